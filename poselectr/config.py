@@ -1,0 +1,183 @@
+"""Configuration dataclasses, named presets and ablation variants.
+
+Configs are frozen dataclasses; `build_model(cfg.model)` is the only place that turns one into
+layers, so layers never see a config. Presets are the two shapes we ship (`paper`, `edge`);
+variants are the paper's ablations applied on top of a preset.
+
+The paper gives no widths or block counts. Our fixed choices, and why:
+
+* ``paper``: ResNet-50 at 256x256, output stride 16 -> a 16x16 feature grid, 3 attention blocks
+  of width 256 with distilling after the first two (16x16 -> 8x8 -> 4x4 would leave too small a
+  graph, so distilling happens once: 16x16 -> 8x8, and the graph block works on 64 nodes),
+  Legendre order K=3, 2 graph layers.
+* ``edge``: ResNet-18 at 128x128, output stride 16 -> 8x8 tokens, 2 attention blocks of width
+  128 with one distilling step -> a 4x4 graph (16 nodes), K=3, 2 graph layers. ResNet-18 is the
+  smallest torchvision-compatible backbone, 128x128 is the crop size at which it stays within a
+  few milliseconds under int8 on 2 cores (see docs/BENCHMARKS.md), and the attention and graph
+  parts at these sizes cost well under 10% of the backbone (see `poselectr model-info`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+BACKBONES = ("resnet18", "resnet34", "resnet50")
+NORMALIZERS = ("sparsemax", "softmax")
+GRAPH_BASES = ("legendre", "chebyshev")
+TRANSLATION_MODES = ("site", "absolute")
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown or inconsistent; the message names the fix."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Shape of the network. Sizes in pixels; `input_size` is the square crop side."""
+
+    backbone: str = "resnet18"
+    output_stride: int = 16
+    input_size: int = 128
+    dim: int = 128
+    heads: int = 4
+    attention_blocks: int = 2
+    ffn_ratio: float = 2.0
+    attention: bool = True
+    normalizer: str = "sparsemax"
+    distill: bool = True
+    distill_steps: int = 1
+    graph_basis: str = "legendre"
+    graph_order: int = 3
+    graph_layers: int = 2
+    head_hidden: int = 256
+    num_objects: int = 1
+    translation: str = "site"
+
+    def __post_init__(self) -> None:
+        _check_choice("backbone", self.backbone, BACKBONES)
+        _check_choice("normalizer", self.normalizer, NORMALIZERS)
+        _check_choice("graph_basis", self.graph_basis, GRAPH_BASES)
+        _check_choice("translation", self.translation, TRANSLATION_MODES)
+        if self.output_stride not in (16, 32):
+            raise ConfigError(f"output_stride must be 16 or 32, got {self.output_stride}")
+        if self.input_size % self.output_stride:
+            raise ConfigError(
+                f"input_size {self.input_size} must be a multiple of output_stride "
+                f"{self.output_stride}"
+            )
+        if self.dim % self.heads:
+            raise ConfigError(f"dim {self.dim} must be divisible by heads {self.heads}")
+        if self.graph_order < 0:
+            raise ConfigError(f"graph_order must be >= 0, got {self.graph_order}")
+        if self.num_objects < 1:
+            raise ConfigError(f"num_objects must be >= 1, got {self.num_objects}")
+        if self.distill and self.attention:
+            steps = min(self.distill_steps, self.attention_blocks - 1)
+            if (self.grid_size(before_distill=True) >> steps) < 2:
+                raise ConfigError(
+                    f"{self.distill_steps} distilling steps shrink the {self.grid_size(True)}"
+                    f"-wide grid below 2x2; use fewer steps or a larger input"
+                )
+
+    def grid_size(self, before_distill: bool = False) -> int:
+        """Side of the square feature grid the graph block sees (nodes = side**2)."""
+        side = self.input_size // self.output_stride
+        if before_distill or not (self.distill and self.attention):
+            return side
+        return side >> min(self.distill_steps, max(self.attention_blocks - 1, 0))
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the paper's loss eta1 * ||R_hat - R||_F^2 + eta2 * ||t_hat - t||^2."""
+
+    eta_rotation: float = 1.0
+    eta_translation: float = 1.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The paper's recipe: Adam, lr 1e-4 halved each epoch, 8 epochs, batch 32, early stopping."""
+
+    epochs: int = 8
+    batch_size: int = 32
+    lr: float = 1e-4
+    lr_decay: float = 0.5
+    weight_decay: float = 0.0
+    early_stop_patience: int = 2
+    bf16: bool = True
+    channels_last: bool = True
+    num_workers: int = 1
+    seed: int = 0
+    max_steps_per_epoch: int = 0
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a run needs; stored whole in every checkpoint."""
+
+    preset: str
+    variant: str
+    model: ModelConfig
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "Config":
+        train = dict(d.get("train", {}))
+        loss = LossConfig(**train.pop("loss", {}))
+        return Config(
+            preset=d["preset"],
+            variant=d["variant"],
+            model=ModelConfig(**d["model"]),
+            train=TrainConfig(loss=loss, **train),
+        )
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(
+        backbone="resnet50",
+        output_stride=16,
+        input_size=256,
+        dim=256,
+        heads=8,
+        attention_blocks=3,
+        distill_steps=1,
+        graph_order=3,
+        graph_layers=2,
+        head_hidden=512,
+    ),
+    "edge": ModelConfig(),
+}
+
+# The paper's ablation names: PoseLecTr+ (Chebyshev), PoseLecTr* (no spatial attention),
+# PoseLecTr# (no self-attention distilling); `softmax` isolates the sparsemax choice.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "cheb": {"graph_basis": "chebyshev"},
+    "no-attention": {"attention": False},
+    "no-distill": {"distill": False},
+    "softmax": {"normalizer": "softmax"},
+}
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"unknown {name} {value!r}; choose one of {', '.join(choices)}")
+
+
+def make_config(
+    preset: str = "edge", variant: str = "full", **model_overrides: Any
+) -> Config:
+    """Build a Config from a preset name, a variant name and optional model field overrides."""
+    _check_choice("preset", preset, tuple(PRESETS))
+    _check_choice("variant", variant, tuple(VARIANTS))
+    model = replace(PRESETS[preset], **VARIANTS[variant])
+    if model_overrides:
+        model = replace(model, **model_overrides)
+    return Config(preset=preset, variant=variant, model=model)

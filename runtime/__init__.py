@@ -1,0 +1,1 @@
+"""Torch-free deployment runtime: frames in, poses out (numpy, opencv, onnxruntime only)."""

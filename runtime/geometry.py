@@ -1,0 +1,176 @@
+"""Pose maths shared by training and deployment (numpy only).
+
+This module is the single definition of how the network's 12 outputs become a pose, so the
+trainer's targets and the runtime's decoding can never drift apart. Poses are model-to-camera,
+OpenCV camera axes (x right, y down, z forward), translations in metres, pixels for image
+coordinates.
+
+Crop boxes are squares ``(cx, cy, size)`` [px]: the crop covers
+``[cx - size/2, cx + size/2) x [cy - size/2, cy + size/2)`` of the frame and is resized to the
+network's input side.
+
+Translation modes:
+
+* ``absolute``: the network regresses t [m] directly (the paper). It cannot generalize across
+  crops, since a crop hides where in the frame the object was.
+* ``site``: scale-invariant translation (GDR-Net's SITE, focal-normalized): the network predicts
+  ``(dx, dy, dz)`` with ``dx = (u - cx) / size``, ``dy = (v - cy) / size`` for the projected
+  object origin ``(u, v)``, and ``dz = t_z * size / f`` with ``f = (fx + fy) / 2``, which is
+  close to the object's metric extent whatever the distance, so it is well scaled to regress.
+  Decoding needs the camera matrix and the box, which the runtime knows and the graph never does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+TRANSLATION_MODES = ("site", "absolute")
+
+
+def project_to_so3(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation to each 3x3 matrix (SVD, determinant fixed to +1).
+
+    Args:
+        m: (..., 3, 3) or (..., 9) matrices, row-major when flat.
+
+    Returns:
+        (..., 3, 3) rotations, float64, orthonormal with det +1.
+    """
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape[-1] == 9:
+        m = m.reshape(*m.shape[:-1], 3, 3)
+    if m.shape[-2:] != (3, 3):
+        raise ValueError(f"expected (..., 3, 3) or (..., 9) matrices, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError("rotation output contains NaN or inf; the model output is not a pose")
+    u, _, vt = np.linalg.svd(m)
+    det = np.linalg.det(u @ vt)
+    d = np.ones(m.shape[:-1])
+    d[..., 2] = np.sign(det) + (det == 0)
+    return (u * d[..., None, :]) @ vt
+
+
+def focal(K: np.ndarray) -> np.ndarray:
+    """Mean focal length [px] of (..., 3, 3) camera matrices -> (...)."""
+    K = np.asarray(K, dtype=np.float64)
+    return 0.5 * (K[..., 0, 0] + K[..., 1, 1])
+
+
+def encode_translation(
+    t: np.ndarray, K: np.ndarray, box: np.ndarray, mode: str = "site"
+) -> np.ndarray:
+    """Translation [m] -> the network's 3 translation targets.
+
+    Args:
+        t: (..., 3) translation [m].
+        K: (..., 3, 3) camera matrix [px].
+        box: (..., 3) square crop box (cx, cy, size) [px].
+        mode: "site" or "absolute".
+
+    Returns:
+        (..., 3) targets: (dx, dy, dz) with dz in metres for "site"; t itself for "absolute".
+    """
+    t = np.asarray(t, dtype=np.float64)
+    if mode == "absolute":
+        return t.copy()
+    _check_mode(mode)
+    K = np.asarray(K, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    z = t[..., 2]
+    u = K[..., 0, 0] * t[..., 0] / z + K[..., 0, 2]
+    v = K[..., 1, 1] * t[..., 1] / z + K[..., 1, 2]
+    size = box[..., 2]
+    return np.stack(
+        [(u - box[..., 0]) / size, (v - box[..., 1]) / size, z * size / focal(K)], axis=-1
+    )
+
+
+def decode_translation(
+    code: np.ndarray, K: np.ndarray, box: np.ndarray, mode: str = "site"
+) -> np.ndarray:
+    """The network's 3 translation outputs -> translation [m]; inverse of `encode_translation`.
+
+    Args:
+        code: (..., 3) network translation outputs.
+        K: (..., 3, 3) camera matrix [px].
+        box: (..., 3) square crop box (cx, cy, size) [px].
+        mode: "site" or "absolute".
+
+    Returns:
+        (..., 3) translation [m].
+    """
+    code = np.asarray(code, dtype=np.float64)
+    if mode == "absolute":
+        return code.copy()
+    _check_mode(mode)
+    K = np.asarray(K, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    size = box[..., 2]
+    z = code[..., 2] * focal(K) / size
+    u = box[..., 0] + code[..., 0] * size
+    v = box[..., 1] + code[..., 1] * size
+    x = (u - K[..., 0, 2]) * z / K[..., 0, 0]
+    y = (v - K[..., 1, 2]) * z / K[..., 1, 1]
+    return np.stack([x, y, z], axis=-1)
+
+
+def decode_pose(
+    out: np.ndarray, K: np.ndarray, box: np.ndarray, mode: str = "site"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Network output 12-vectors -> (R, t).
+
+    Args:
+        out: (B, 12) raw outputs: 9 rotation entries (row-major) then 3 translation codes.
+        K: (B, 3, 3) or (3, 3) camera matrix [px].
+        box: (B, 3) square crop boxes (cx, cy, size) [px].
+        mode: translation mode of the model.
+
+    Returns:
+        R: (B, 3, 3) rotations; t: (B, 3) translations [m].
+    """
+    out = np.asarray(out, dtype=np.float64)
+    if out.ndim != 2 or out.shape[1] != 12:
+        raise ValueError(f"expected (B, 12) pose outputs, got shape {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError("model output contains NaN or inf; refusing to return it as a pose")
+    K = np.broadcast_to(np.asarray(K, dtype=np.float64), (out.shape[0], 3, 3))
+    return project_to_so3(out[:, :9]), decode_translation(out[:, 9:], K, box, mode)
+
+
+def project_points(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Project model points into the image.
+
+    Args:
+        points: (N, 3) model points [m].
+        R: (3, 3) rotation; t: (3,) translation [m]; K: (3, 3) camera matrix [px].
+
+    Returns:
+        (N, 2) pixel coordinates.
+    """
+    cam = np.asarray(points, dtype=np.float64) @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
+    uvw = cam @ np.asarray(K, dtype=np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def square_box(x: float, y: float, w: float, h: float, scale: float = 1.0) -> np.ndarray:
+    """Square crop box (cx, cy, size) [px] around an axis-aligned box (x, y, w, h) [px]."""
+    return np.array([x + 0.5 * w, y + 0.5 * h, max(w, h) * scale], dtype=np.float64)
+
+
+def crop_matrix(box: np.ndarray, out_size: int) -> np.ndarray:
+    """2x3 affine map from frame pixels to crop pixels for `cv2.warpAffine`.
+
+    Args:
+        box: (3,) square box (cx, cy, size) [px].
+        out_size: side of the output crop [px].
+    """
+    cx, cy, size = (float(v) for v in box)
+    if not size > 0:
+        raise ValueError(f"crop box size must be positive, got {size}")
+    s = out_size / size
+    return np.array([[s, 0.0, -s * (cx - 0.5 * size)], [0.0, s, -s * (cy - 0.5 * size)]])
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in TRANSLATION_MODES:
+        raise ValueError(f"unknown translation mode {mode!r}; choose one of {TRANSLATION_MODES}")

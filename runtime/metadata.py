@@ -1,0 +1,108 @@
+"""The runtime contract carried inside every exported ONNX file (`metadata_props`).
+
+Export writes it, the runtime reads it: input size, normalization, colour order, translation
+parameterization, objects (ids, names, diameters [m], symmetry, 3D box [m]), the model config and
+the calibration set's hash. One JSON document under the key ``poselectr``.
+
+Model I/O, fixed by schema version 1:
+    inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
+            ``obj_index`` (B,) int64, index into `objects` (not the BOP object id)
+    outputs ``pose``      (B, 12) float32: 9 rotation entries row-major, 3 translation codes
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+METADATA_KEY = "poselectr"
+SCHEMA_VERSION = 1
+INPUT_IMAGE = "image"
+INPUT_OBJECT = "obj_index"
+OUTPUT_POSE = "pose"
+
+
+class MetadataError(ValueError):
+    """The model file's metadata is missing, malformed or of an unknown schema."""
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """One object the model knows. Lengths in metres."""
+
+    obj_id: int
+    name: str
+    diameter: float
+    symmetric: bool
+    bbox_min: tuple[float, float, float]
+    bbox_size: tuple[float, float, float]
+
+    def corners(self) -> list[tuple[float, float, float]]:
+        """The 8 corners [m] of the model's axis-aligned 3D box."""
+        (x0, y0, z0), (sx, sy, sz) = self.bbox_min, self.bbox_size
+        return [
+            (x0 + i * sx, y0 + j * sy, z0 + k * sz) for i in (0, 1) for j in (0, 1) for k in (0, 1)
+        ]
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    """Everything the runtime needs to preprocess inputs and decode outputs."""
+
+    input_size: int
+    objects: tuple[ObjectInfo, ...]
+    translation: str = "site"
+    colour: str = "RGB"
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    crop_scale: float = 1.2
+    precision: str = "fp32"
+    preset: str = "edge"
+    variant: str = "full"
+    model_config: dict[str, Any] = field(default_factory=dict)
+    calibration_hash: str = ""
+    version: str = ""
+    schema_version: int = SCHEMA_VERSION
+
+    def object_index(self, obj_id: int) -> int:
+        """Index of BOP object id `obj_id` in `objects` (the model's `obj_index` input)."""
+        for i, o in enumerate(self.objects):
+            if o.obj_id == obj_id:
+                return i
+        known = ", ".join(str(o.obj_id) for o in self.objects)
+        raise MetadataError(f"object id {obj_id} is not one this model knows ({known})")
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @staticmethod
+    def from_json(text: str) -> "ModelMetadata":
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise MetadataError(f"poselectr metadata is not valid JSON: {e}") from None
+        version = d.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise MetadataError(
+                f"metadata schema version {version!r} is not supported by this runtime "
+                f"(it reads version {SCHEMA_VERSION}); re-export the model with this version "
+                "of poselectr or upgrade the runtime"
+            )
+        try:
+            objects = tuple(
+                ObjectInfo(
+                    obj_id=int(o["obj_id"]),
+                    name=str(o["name"]),
+                    diameter=float(o["diameter"]),
+                    symmetric=bool(o["symmetric"]),
+                    bbox_min=tuple(o["bbox_min"]),
+                    bbox_size=tuple(o["bbox_size"]),
+                )
+                for o in d.pop("objects")
+            )
+            for key in ("mean", "std"):
+                d[key] = tuple(d[key])
+            return ModelMetadata(objects=objects, **d)
+        except (KeyError, TypeError) as e:
+            raise MetadataError(f"poselectr metadata is incomplete or malformed: {e}") from None
