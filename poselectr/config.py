@@ -23,13 +23,15 @@ import dataclasses
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from runtime.errors import PoselectrError
+
 BACKBONES = ("resnet18", "resnet34", "resnet50")
 NORMALIZERS = ("sparsemax", "softmax")
 GRAPH_BASES = ("legendre", "chebyshev")
 TRANSLATION_MODES = ("site", "absolute")
 
 
-class ConfigError(ValueError):
+class ConfigError(PoselectrError, ValueError):
     """A configuration value is unknown or inconsistent; the message names the fix."""
 
 

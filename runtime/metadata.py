@@ -16,6 +16,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from runtime.errors import PoselectrError
+
 METADATA_KEY = "poselectr"
 SCHEMA_VERSION = 1
 INPUT_IMAGE = "image"
@@ -23,7 +25,7 @@ INPUT_OBJECT = "obj_index"
 OUTPUT_POSE = "pose"
 
 
-class MetadataError(ValueError):
+class MetadataError(PoselectrError, ValueError):
     """The model file's metadata is missing, malformed or of an unknown schema."""
 
 

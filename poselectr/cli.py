@@ -1,0 +1,67 @@
+"""The one `poselectr` command line; each subcommand's module is imported only when it runs.
+
+A subcommand module defines ``HELP: str``, ``add_arguments(parser)`` and ``run(args) -> int``,
+and imports its heavy dependencies (torch, onnx, rerun) inside ``run`` so that ``poselectr
+--help`` and the torch-free commands start fast and work on a base install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from runtime.errors import PoselectrError
+
+COMMANDS: dict[str, str] = {
+    "model-info": "poselectr.commands.model_info",
+    "synth": "poselectr.data.synth_cli",
+    "train": "poselectr.commands.train",
+    "eval": "poselectr.commands.evaluate",
+    "ablate": "poselectr.commands.ablate",
+    "export": "export.cli",
+    "parity": "export.parity_cli",
+    "run": "runtime.cli",
+    "demo": "runtime.demo_cli",
+    "calibrate": "calibration.cli",
+    "bench": "benchmarks_cli",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from poselectr import __version__
+
+    parser = argparse.ArgumentParser(prog="poselectr", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"poselectr {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name and module_name.startswith(e.name):
+                continue  # that stage is not part of this install
+            raise
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except PoselectrError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
