@@ -35,6 +35,11 @@ class ConfigError(PoselectrError, ValueError):
     """A configuration value is unknown or inconsistent; the message names the fix."""
 
 
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"unknown {name} {value!r}; choose one of {', '.join(choices)}")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Shape of the network. Sizes in pixels; `input_size` is the square crop side."""
@@ -166,11 +171,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "no-distill": {"distill": False},
     "softmax": {"normalizer": "softmax"},
 }
-
-
-def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ConfigError(f"unknown {name} {value!r}; choose one of {', '.join(choices)}")
 
 
 def make_config(
