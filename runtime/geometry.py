@@ -15,8 +15,10 @@ Translation modes:
   crops, since a crop hides where in the frame the object was.
 * ``site``: scale-invariant translation (GDR-Net's SITE, focal-normalized): the network predicts
   ``(dx, dy, dz)`` with ``dx = (u - cx) / size``, ``dy = (v - cy) / size`` for the projected
-  object origin ``(u, v)``, and ``dz = t_z * size / f`` with ``f = (fx + fy) / 2``, which is
-  close to the object's metric extent whatever the distance, so it is well scaled to regress.
+  object origin ``(u, v)``, and ``dz = t_z * size / (f * SITE_DEPTH_UNIT)`` with
+  ``f = (fx + fy) / 2``. ``t_z * size / f`` is close to the object's metric extent whatever its
+  distance; dividing by a fixed 0.1 m makes dz of order 1, like the rotation entries, so the
+  paper's unweighted L2 loss does not starve the depth (the term ADD is most sensitive to).
   Decoding needs the camera matrix and the box, which the runtime knows and the graph never does.
 """
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 TRANSLATION_MODES = ("site", "absolute")
+SITE_DEPTH_UNIT = 0.1  # [m]
 
 
 def project_to_so3(m: np.ndarray) -> np.ndarray:
@@ -68,7 +71,7 @@ def encode_translation(
         mode: "site" or "absolute".
 
     Returns:
-        (..., 3) targets: (dx, dy, dz) with dz in metres for "site"; t itself for "absolute".
+        (..., 3) targets: (dx, dy, dz), unitless, for "site"; t itself for "absolute".
     """
     t = np.asarray(t, dtype=np.float64)
     if mode == "absolute":
@@ -81,7 +84,7 @@ def encode_translation(
     v = K[..., 1, 1] * t[..., 1] / z + K[..., 1, 2]
     size = box[..., 2]
     return np.stack(
-        [(u - box[..., 0]) / size, (v - box[..., 1]) / size, z * size / focal(K)], axis=-1
+        [(u - box[..., 0]) / size, (v - box[..., 1]) / size, z * size / (focal(K) * SITE_DEPTH_UNIT)], axis=-1
     )
 
 
@@ -106,7 +109,7 @@ def decode_translation(
     K = np.asarray(K, dtype=np.float64)
     box = np.asarray(box, dtype=np.float64)
     size = box[..., 2]
-    z = code[..., 2] * focal(K) / size
+    z = code[..., 2] * focal(K) * SITE_DEPTH_UNIT / size
     u = box[..., 0] + code[..., 0] * size
     v = box[..., 1] + code[..., 1] * size
     x = (u - K[..., 0, 2]) * z / K[..., 0, 0]
