@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from runtime.errors import PoselectrError
+from runtime.intrinsics import CameraIntrinsics
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 MIN_IMAGES = 5
@@ -71,6 +72,10 @@ class CalibrationResult:
     square: float
     rvecs: tuple[np.ndarray, ...] = field(default=(), repr=False)
     tvecs: tuple[np.ndarray, ...] = field(default=(), repr=False)
+
+    def intrinsics(self) -> CameraIntrinsics:
+        """The calibrated camera as the runtime's `CameraIntrinsics` (for saving / loading)."""
+        return CameraIntrinsics(K=self.K, dist=self.dist, width=self.width, height=self.height)
 
     def summary(self) -> str:
         """Human-readable report: K, distortion, RMS, per-image errors and rejected images."""

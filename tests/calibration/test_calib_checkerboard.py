@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from calibration import cli as calib_cli
 from calibration.checkerboard import (
     CalibrationError,
+    calibrate_images,
     board_points,
     calibrate_folder,
     find_corners,
     parse_board,
 )
+from runtime.intrinsics import CameraIntrinsics
 
 W, H = 640, 480
 K_TRUE = np.array([[600.0, 0.0, 322.0], [0.0, 590.0, 236.0], [0.0, 0.0, 1.0]])
@@ -125,9 +129,15 @@ def test_detected_corners_match_projection(tmp_path: Path) -> None:
     assert np.max(np.linalg.norm(corners - ref.reshape(-1, 2), axis=1)) < 0.15
 
 
-def test_recovers_known_intrinsics_without_distortion(tmp_path: Path) -> None:
-    _write_views(tmp_path / "imgs", None)
-    res = calibrate_folder(tmp_path / "imgs", BOARD, SQUARE)
+@pytest.fixture(scope="module")
+def clean_views(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("clean") / "imgs"
+    _write_views(folder, None)
+    return folder
+
+
+def test_recovers_known_intrinsics_without_distortion(clean_views: Path) -> None:
+    res = calibrate_folder(clean_views, BOARD, SQUARE)
     assert (res.width, res.height) == (W, H)
     assert len(res.per_image) == len(POSES) and not res.rejected
     assert np.all(_rel_err(res.K) < 0.01), res.summary()
@@ -182,3 +192,41 @@ def test_missing_or_empty_folder(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(CalibrationError, match="no images"):
         calibrate_folder(tmp_path / "empty", BOARD, SQUARE)
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    calib_cli.add_arguments(parser)
+    return calib_cli.run(parser.parse_args(argv))
+
+
+@pytest.mark.parametrize("fmt", ["opencv", "ros"])
+def test_cli_writes_intrinsics_the_runtime_reads(
+    clean_views: Path, tmp_path: Path, fmt: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cam.yaml"
+    argv = ["--images", str(clean_views), "--board", "9x6", "--square-mm", "25", "--out", str(out),
+            "--format", fmt]
+    assert _cli(argv) == 0
+    text = capsys.readouterr().out
+    assert "RMS" in text and "view_00.png" in text and f"wrote {fmt}" in text
+    cam = CameraIntrinsics.load(out)
+    ref = calibrate_images(sorted(clean_views.iterdir()), BOARD, SQUARE)
+    assert cam.size == (W, H)
+    assert np.allclose(cam.K, ref.K, rtol=1e-9) and np.allclose(cam.dist[:5], ref.dist, atol=1e-12)
+    assert np.all(_rel_err(cam.K) < 0.01)
+
+
+def test_cli_user_errors(clean_views: Path, tmp_path: Path) -> None:
+    base = ["--images", str(clean_views), "--out", str(tmp_path / "cam.yaml")]
+    with pytest.raises(CalibrationError, match="COLSxROWS"):
+        _cli(base + ["--board", "nine", "--square-mm", "25"])
+    with pytest.raises(CalibrationError, match="positive"):
+        _cli(base + ["--board", "9x6", "--square-mm", "0"])
+    with pytest.raises(CalibrationError, match="does not exist"):
+        _cli(["--images", str(clean_views), "--out", str(tmp_path / "no" / "cam.yaml"),
+              "--board", "9x6", "--square-mm", "25"])
+    # A board larger than the printed one is found in no image: every image is listed.
+    with pytest.raises(CalibrationError, match="only 0 of 10") as e:
+        _cli(base + ["--board", "10x7", "--square-mm", "25"])
+    assert "view_09.png: no complete 10x7 board found" in str(e.value)
