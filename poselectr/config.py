@@ -6,15 +6,18 @@ variants are the paper's ablations applied on top of a preset.
 
 The paper gives no widths or block counts. Our fixed choices, and why:
 
-* ``paper``: ResNet-50 at 256x256, output stride 16 -> a 16x16 feature grid, 3 attention blocks
-  of width 256 with distilling after the first two (16x16 -> 8x8 -> 4x4 would leave too small a
-  graph, so distilling happens once: 16x16 -> 8x8, and the graph block works on 64 nodes),
-  Legendre order K=3, 2 graph layers.
-* ``edge``: ResNet-18 at 128x128, output stride 16 -> 8x8 tokens, 2 attention blocks of width
-  128 with one distilling step -> a 4x4 graph (16 nodes), K=3, 2 graph layers. ResNet-18 is the
-  smallest torchvision-compatible backbone, 128x128 is the crop size at which it stays within a
-  few milliseconds under int8 on 2 cores (see docs/BENCHMARKS.md), and the attention and graph
-  parts at these sizes cost well under 10% of the backbone (see `poselectr model-info`).
+* ``paper``: ResNet-50 (all 4 stages, layer4 dilated) at 256x256, output stride 16 -> a 16x16
+  grid of 256 tokens, 3 attention blocks of width 256 (8 heads), one distilling step after the
+  first block (16x16 -> 8x8; a second would leave a 4x4 graph too coarse for the Legendre
+  block), so the graph block works on 64 nodes; Legendre order K=3, 2 graph layers.
+* ``edge``: ResNet-18 up to layer3 (stride 16, 2.8M of its 11.7M parameters) at 128x128 -> 8x8
+  tokens, 2 attention blocks of width 128 (4 heads) with one distilling step -> a 4x4 graph (16
+  nodes), K=3, 2 graph layers. layer4 of ResNet-18 holds 3/4 of its weights but adds little at
+  a 128-pixel crop; without it the model fits a ~12 MB checkpoint and a few milliseconds of int8
+  on 2 cores (measured numbers: `poselectr model-info`, docs/BENCHMARKS.md).
+
+Distilling sits between attention blocks; in the `no-attention` ablation the distilling layers
+stay (as plain conv + pool), so the graph block sees the same grid and only attention differs.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class ModelConfig:
     """Shape of the network. Sizes in pixels; `input_size` is the square crop side."""
 
     backbone: str = "resnet18"
+    backbone_stages: int = 3
     output_stride: int = 16
     input_size: int = 128
     dim: int = 128
@@ -69,6 +73,10 @@ class ModelConfig:
         _check_choice("translation", self.translation, TRANSLATION_MODES)
         if self.output_stride not in (16, 32):
             raise ConfigError(f"output_stride must be 16 or 32, got {self.output_stride}")
+        if self.backbone_stages not in (3, 4):
+            raise ConfigError(f"backbone_stages must be 3 or 4, got {self.backbone_stages}")
+        if self.backbone_stages == 3 and self.output_stride != 16:
+            raise ConfigError("a 3-stage backbone (no layer4) has output stride 16; set 16")
         if self.input_size % self.output_stride:
             raise ConfigError(
                 f"input_size {self.input_size} must be a multiple of output_stride "
@@ -80,8 +88,8 @@ class ModelConfig:
             raise ConfigError(f"graph_order must be >= 0, got {self.graph_order}")
         if self.num_objects < 1:
             raise ConfigError(f"num_objects must be >= 1, got {self.num_objects}")
-        if self.distill and self.attention:
-            steps = min(self.distill_steps, self.attention_blocks - 1)
+        if self.distill:
+            steps = min(self.distill_steps, max(self.attention_blocks - 1, 0))
             if (self.grid_size(before_distill=True) >> steps) < 2:
                 raise ConfigError(
                     f"{self.distill_steps} distilling steps shrink the {self.grid_size(True)}"
@@ -91,7 +99,7 @@ class ModelConfig:
     def grid_size(self, before_distill: bool = False) -> int:
         """Side of the square feature grid the graph block sees (nodes = side**2)."""
         side = self.input_size // self.output_stride
-        if before_distill or not (self.distill and self.attention):
+        if before_distill or not self.distill:
             return side
         return side >> min(self.distill_steps, max(self.attention_blocks - 1, 0))
 
@@ -149,6 +157,7 @@ class Config:
 PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(
         backbone="resnet50",
+        backbone_stages=4,
         output_stride=16,
         input_size=256,
         dim=256,

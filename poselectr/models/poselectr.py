@@ -1,0 +1,87 @@
+"""PoseLecTr: backbone -> projection + 2D positions -> attention blocks with distilling ->
+Legendre (or Chebyshev) graph block -> pose head. `build_model` maps a ModelConfig onto layers.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from poselectr.config import ModelConfig
+from poselectr.layers import AttentionBlock, DistillingLayer, PolynomialGraphConv
+from poselectr.layers.positional import sincos_2d
+from poselectr.models.head import PoseHead
+from poselectr.models.resnet import ResNet
+from runtime.errors import PoselectrError
+
+
+class PoseLecTr(nn.Module):
+    """(B, 3, S, S) normalized RGB crops + (B,) object indices -> (B, 12) pose outputs.
+
+    The 12 outputs are 9 rotation entries (row-major, projected to SO(3) after the network) and
+    3 translation codes (see runtime.geometry for the modes).
+    """
+
+    def __init__(
+        self, *, backbone: ResNet, dim: int, grid: int, stages: nn.ModuleList,
+        graph: nn.ModuleList, head: PoseHead, input_size: int,
+    ) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.proj = nn.Sequential(
+            nn.Conv2d(backbone.out_channels, dim, 1, bias=False), nn.BatchNorm2d(dim)
+        )
+        self.register_buffer("pos", sincos_2d(grid, grid, dim), persistent=False)
+        self.stages = stages
+        self.graph = graph
+        self.head = head
+        self.input_size = input_size
+
+    def forward(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise PoselectrError(f"expected images (B, 3, H, W), got shape {tuple(image.shape)}")
+        if image.shape[-2:] != (self.input_size, self.input_size):
+            raise PoselectrError(
+                f"expected {self.input_size}x{self.input_size} crops, got "
+                f"{image.shape[-2]}x{image.shape[-1]}; resize to the preset's input size"
+            )
+        x = self.proj(self.backbone(image))  # (B, D, h, w)
+        b, d, h, w = x.shape
+        x = x.flatten(2).transpose(1, 2) + self.pos  # (B, N, D)
+        for stage in self.stages:
+            if isinstance(stage, DistillingLayer):
+                x = stage(x.transpose(1, 2).reshape(b, d, h, w))
+                h, w = x.shape[-2:]
+                x = x.flatten(2).transpose(1, 2)
+            else:
+                x = stage(x)
+        for layer in self.graph:
+            x = layer(x)
+        return self.head(x, obj_index)
+
+
+def build_model(cfg: ModelConfig) -> PoseLecTr:
+    """The one place a config becomes layers."""
+    backbone = ResNet(cfg.backbone, stages=cfg.backbone_stages, output_stride=cfg.output_stride)
+    side = cfg.grid_size(before_distill=True)
+    stages: list[nn.Module] = []
+    distills_left = cfg.distill_steps if cfg.distill else 0
+    for i in range(cfg.attention_blocks):
+        if cfg.attention:
+            stages.append(AttentionBlock(dim=cfg.dim, heads=cfg.heads, ffn_ratio=cfg.ffn_ratio,
+                                         normalizer=cfg.normalizer))
+        if distills_left and i < cfg.attention_blocks - 1:
+            stages.append(DistillingLayer(dim=cfg.dim))
+            side = (side + 1) // 2
+            distills_left -= 1
+    assert side == cfg.grid_size(), (side, cfg.grid_size())
+    graph = [
+        PolynomialGraphConv(dim=cfg.dim, grid=(side, side), order=cfg.graph_order,
+                            basis=cfg.graph_basis)
+        for _ in range(cfg.graph_layers)
+    ]
+    head = PoseHead(num_nodes=side * side, dim=cfg.dim, hidden=cfg.head_hidden,
+                    num_objects=cfg.num_objects)
+    return PoseLecTr(backbone=backbone, dim=cfg.dim, grid=cfg.grid_size(before_distill=True),
+                     stages=nn.ModuleList(stages), graph=nn.ModuleList(graph), head=head,
+                     input_size=cfg.input_size)

@@ -1,0 +1,78 @@
+import pytest
+import torch
+
+from poselectr.config import PRESETS, VARIANTS, ConfigError, make_config
+from poselectr.layers import AttentionBlock, DistillingLayer, PolynomialGraphConv
+from poselectr.models import build_model
+from runtime.errors import PoselectrError
+
+
+def _small(preset: str, variant: str):
+    # Paper-sized widths at a reduced input keep this test quick; the real sizes are exercised
+    # by test_paper_preset_full_size below.
+    cfg = make_config(preset, variant, num_objects=3)
+    if preset == "paper":
+        cfg = make_config(preset, variant, num_objects=3, input_size=128, dim=64, heads=4,
+                          head_hidden=64)
+    return cfg
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_every_preset_and_variant_runs_forward_and_backward(preset, variant):
+    cfg = _small(preset, variant).model
+    model = build_model(cfg)
+    x = torch.randn(2, 3, cfg.input_size, cfg.input_size)
+    out = model(x, torch.tensor([0, 2]))
+    assert out.shape == (2, 12)
+    out.square().sum().backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+
+
+def test_paper_preset_full_size():
+    cfg = make_config("paper").model
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        assert model(torch.randn(1, 3, 256, 256), torch.zeros(1, dtype=torch.long)).shape == (1, 12)
+    assert model.backbone.name == "resnet50" and cfg.grid_size() == 8
+
+
+def _kinds(model):
+    return [type(m) for m in model.modules()]
+
+
+def test_variant_switches_change_the_graph():
+    full = build_model(make_config("edge").model)
+    assert AttentionBlock in _kinds(full) and DistillingLayer in _kinds(full)
+    no_att = build_model(make_config("edge", "no-attention").model)
+    assert AttentionBlock not in _kinds(no_att) and DistillingLayer in _kinds(no_att)
+    no_dist = build_model(make_config("edge", "no-distill").model)
+    assert DistillingLayer not in _kinds(no_dist)
+    assert no_dist.graph[0].num_nodes == 64 and full.graph[0].num_nodes == 16
+    cheb = build_model(make_config("edge", "cheb").model)
+    assert {g.basis for g in cheb.graph} == {"chebyshev"}
+    assert {g.basis for g in full.graph} == {"legendre"}
+    soft = build_model(make_config("edge", "softmax").model)
+    assert {b.attn.normalizer for b in soft.stages if isinstance(b, AttentionBlock)} == {"softmax"}
+    assert all(isinstance(g, PolynomialGraphConv) for g in full.graph)
+
+
+def test_object_aware_head_selects_per_object_outputs():
+    model = build_model(make_config("edge", num_objects=4).model).eval()
+    x = torch.randn(1, 3, 128, 128).repeat(4, 1, 1, 1)
+    with torch.no_grad():
+        model.head.out.weight.normal_()
+        out = model(x, torch.arange(4))
+    assert not torch.allclose(out[0], out[1])
+
+
+def test_bad_inputs_are_named():
+    model = build_model(make_config("edge").model)
+    with pytest.raises(PoselectrError, match="128x128"):
+        model(torch.zeros(1, 3, 96, 96), torch.zeros(1, dtype=torch.long))
+    with pytest.raises(PoselectrError, match=r"\(B, 3, H, W\)"):
+        model(torch.zeros(1, 1, 128, 128), torch.zeros(1, dtype=torch.long))
+    with pytest.raises(ConfigError, match="edge, paper|paper, edge"):
+        make_config("tiny")
+    with pytest.raises(ConfigError, match="no-attention"):
+        make_config("edge", "nope")
