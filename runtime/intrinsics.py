@@ -1,0 +1,471 @@
+"""Camera intrinsics: the camera matrix, lens distortion and the image size they belong to.
+
+Three file formats are read, and the first two written:
+
+* OpenCV YAML/XML/JSON as `cv2.FileStorage` writes it (``camera_matrix``,
+  ``distortion_coefficients``, ``image_width``, ``image_height``), e.g. OpenCV's calibration
+  sample and `poselectr calibrate`.
+* ROS ``camera_info`` YAML (``camera_calibration``'s ``ost.yaml``). PyYAML is not a dependency
+  of the device install, so a small parser reads the fixed layout ROS writes.
+* BOP ``scene_camera.json`` (one entry per image: ``cam_K``) and BOP's dataset-level
+  ``camera.json`` (``fx, fy, cx, cy, width, height``). BOP images are already undistorted.
+
+Distortion coefficients follow OpenCV's order ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3,
+s4[, tx, ty]]]])``; they act on normalized image coordinates and so do not change with the image
+resolution, while K does.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import PoselectrError
+
+# Lengths cv2.initUndistortRectifyMap accepts (0 means no distortion).
+DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
+
+
+class IntrinsicsError(PoselectrError, ValueError):
+    """A camera intrinsics file or value is missing, malformed or does not fit the frames."""
+
+
+@dataclass(frozen=True, eq=False)
+class CameraIntrinsics:
+    """A pinhole camera with OpenCV lens distortion.
+
+    Attributes:
+        K: (3, 3) camera matrix [px], ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``.
+        dist: (N,) distortion coefficients, N in `DIST_LENGTHS`, OpenCV order; unitless.
+        width: image width [px] that K belongs to.
+        height: image height [px] that K belongs to.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    width: int = 0
+    height: int = 0
+
+    def __post_init__(self) -> None:
+        try:
+            K = np.array(self.K, dtype=np.float64)
+            dist = np.array(self.dist, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as e:
+            raise IntrinsicsError(f"camera matrix or distortion is not numeric: {e}") from None
+        if K.shape != (3, 3):
+            raise IntrinsicsError(f"camera matrix must be 3x3, got shape {K.shape}")
+        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist))):
+            raise IntrinsicsError("camera matrix or distortion contains NaN or inf")
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise IntrinsicsError(f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+        if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+            raise IntrinsicsError(
+                f"camera matrix must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
+            )
+        if dist.size not in DIST_LENGTHS:
+            raise IntrinsicsError(
+                f"{dist.size} distortion coefficients; OpenCV takes {DIST_LENGTHS[1:]} "
+                "(k1, k2, p1, p2[, k3, ...])"
+            )
+        if int(self.width) != self.width or int(self.height) != self.height:
+            raise IntrinsicsError(f"image size must be whole pixels, got {self.width}x{self.height}")
+        if not (int(self.width) > 0 and int(self.height) > 0):
+            raise IntrinsicsError(f"image size must be positive, got {self.width}x{self.height}")
+        K.setflags(write=False)
+        dist.setflags(write=False)
+        # frozen dataclass: the validated, read-only copies replace the caller's arrays
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", dist)
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) [px]."""
+        return self.width, self.height
+
+    @property
+    def has_distortion(self) -> bool:
+        """Whether any distortion coefficient is non-zero (undistortion would change pixels)."""
+        return bool(np.any(self.dist != 0))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CameraIntrinsics):
+            return NotImplemented
+        return (
+            self.size == other.size
+            and np.array_equal(self.K, other.K)
+            and np.array_equal(_pad_dist(self.dist), _pad_dist(other.dist))
+        )
+
+    def __repr__(self) -> str:
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        return (
+            f"CameraIntrinsics({self.width}x{self.height}, fx={fx:.2f}, fy={fy:.2f}, "
+            f"cx={cx:.2f}, cy={cy:.2f}, dist={np.round(self.dist, 6).tolist()})"
+        )
+
+    def scaled_to(self, width: int, height: int) -> "CameraIntrinsics":
+        """The same camera at another resolution of the same field of view.
+
+        Cameras offer several resolutions of one sensor readout; K scales with them while the
+        distortion coefficients (normalized coordinates) do not. A different aspect ratio means a
+        cropped sensor mode, whose principal point cannot be inferred, so it is refused.
+
+        Args:
+            width: target image width [px].
+            height: target image height [px].
+
+        Returns:
+            Intrinsics for `width` x `height`.
+
+        Raises:
+            IntrinsicsError: the aspect ratio differs by more than one pixel's rounding.
+        """
+        if (width, height) == self.size:
+            return self
+        if width <= 0 or height <= 0:
+            raise IntrinsicsError(f"image size must be positive, got {width}x{height}")
+        sx, sy = width / self.width, height / self.height
+        # Resolutions are rounded to whole (often even) pixels, e.g. 1280x720 -> 854x480, so allow
+        # the two scales to disagree by about one pixel of the larger side.
+        if abs(sx - sy) * max(width, height) > 1.0 + 1e-9:
+            raise IntrinsicsError(
+                f"intrinsics are for {self.width}x{self.height} but the frames are {width}x{height}: "
+                "a different aspect ratio is a different (cropped) sensor mode; calibrate the "
+                "camera at this resolution"
+            )
+        K = self.K.copy()
+        # OpenCV puts pixel centres at integer coordinates, so x -> (x + 0.5) * s - 0.5.
+        K[0, 0] *= sx
+        K[0, 1] *= sx
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 1] *= sy
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        return CameraIntrinsics(K=K, dist=self.dist, width=width, height=height)
+
+    @staticmethod
+    def load(
+        path: str | Path, *, image_id: int | None = None, image_size: tuple[int, int] | None = None
+    ) -> "CameraIntrinsics":
+        """Read intrinsics from an OpenCV, ROS camera_info or BOP file (detected from content).
+
+        Args:
+            path: the file.
+            image_id: for BOP ``scene_camera.json``, which image's entry (default: the only
+                camera in the file, or an error when entries differ).
+            image_size: (width, height) [px] to use when the file does not record the image
+                size (BOP ``scene_camera.json`` does not).
+        """
+        path = Path(path)
+        text = _read_text(path)
+        if path.suffix.lower() == ".json":
+            try:
+                doc = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise IntrinsicsError(f"{path}: not valid JSON: {e}") from None
+            if isinstance(doc, dict) and "camera_matrix" in doc:
+                return load_opencv(path)
+            return load_bop(path, image_id=image_id, image_size=image_size)
+        stripped = text.lstrip()
+        if stripped.startswith("%YAML") or stripped.startswith("<?xml") or "!!opencv-matrix" in text:
+            return load_opencv(path)
+        return load_ros_yaml(path)
+
+
+def _pad_dist(d: np.ndarray) -> np.ndarray:
+    out = np.zeros(14)
+    out[: d.size] = d
+    return out
+
+
+def _read_text(path: Path) -> str:
+    if not path.exists():
+        raise IntrinsicsError(f"camera intrinsics file {path} does not exist")
+    if not path.is_file():
+        raise IntrinsicsError(f"camera intrinsics path {path} is not a file")
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise IntrinsicsError(f"{path} is not a text file (OpenCV/ROS YAML or BOP JSON)") from None
+
+
+# --- OpenCV FileStorage -------------------------------------------------------------------------
+
+
+def load_opencv(path: str | Path) -> CameraIntrinsics:
+    """Read an OpenCV FileStorage file (YAML, XML or JSON) with ``camera_matrix``,
+    ``distortion_coefficients`` (optional), ``image_width`` and ``image_height``."""
+    import cv2
+
+    path = Path(path)
+    _read_text(path)
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        opened = fs.isOpened()
+    except (cv2.error, SystemError) as e:
+        raise IntrinsicsError(f"{path}: OpenCV cannot parse it: {str(e).strip()}") from None
+    if not opened:
+        raise IntrinsicsError(f"{path}: OpenCV cannot open it as a FileStorage file")
+    try:
+        K = fs.getNode("camera_matrix").mat()
+        if K is None:
+            raise IntrinsicsError(f"{path}: no 'camera_matrix' matrix")
+        d_node = fs.getNode("distortion_coefficients")
+        dist = np.zeros(0) if d_node.empty() else d_node.mat()
+        if dist is None:
+            raise IntrinsicsError(f"{path}: 'distortion_coefficients' is not a matrix")
+        size = []
+        for key in ("image_width", "image_height"):
+            node = fs.getNode(key)
+            if node.empty() or not node.isInt() and not node.isReal():
+                raise IntrinsicsError(f"{path}: missing '{key}' (the image size K belongs to)")
+            size.append(node.real())
+    finally:
+        fs.release()
+    try:
+        return CameraIntrinsics(K=K, dist=dist, width=size[0], height=size[1])
+    except IntrinsicsError as e:
+        raise IntrinsicsError(f"{path}: {e}") from None
+
+
+def save_opencv(intrinsics: CameraIntrinsics, path: str | Path) -> None:
+    """Write intrinsics as OpenCV FileStorage (format from the suffix: .yaml/.yml, .xml, .json)."""
+    import cv2
+
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    if not fs.isOpened():
+        raise IntrinsicsError(f"cannot write {path}")
+    try:
+        fs.write("image_width", int(intrinsics.width))
+        fs.write("image_height", int(intrinsics.height))
+        fs.write("camera_matrix", np.asarray(intrinsics.K, dtype=np.float64))
+        # OpenCV's own calibration writes the distortion as a row vector; keep that shape.
+        dist = intrinsics.dist if intrinsics.dist.size else np.zeros(5)
+        fs.write("distortion_coefficients", dist.reshape(1, -1))
+    finally:
+        fs.release()
+
+
+# --- ROS camera_info YAML -----------------------------------------------------------------------
+
+_ROS_MODELS = {"plumb_bob": (5,), "rational_polynomial": (8,)}
+
+
+def load_ros_yaml(path: str | Path) -> CameraIntrinsics:
+    """Read a ROS ``camera_info`` YAML file (``camera_calibration``'s output).
+
+    Supports the ``plumb_bob`` and ``rational_polynomial`` distortion models (OpenCV's own);
+    ``equidistant`` (fisheye) is a different lens model and is refused.
+    """
+    path = Path(path)
+    doc = _parse_simple_yaml(_read_text(path), path)
+    try:
+        width, height = doc["image_width"], doc["image_height"]
+        cm = doc["camera_matrix"]
+        K = np.array(cm["data"], dtype=np.float64).reshape(int(cm["rows"]), int(cm["cols"]))
+    except KeyError as e:
+        raise IntrinsicsError(f"{path}: ROS camera_info is missing {e}") from None
+    except (TypeError, ValueError) as e:
+        raise IntrinsicsError(f"{path}: malformed camera_matrix: {e}") from None
+    model = doc.get("distortion_model", "plumb_bob")
+    dist_doc = doc.get("distortion_coefficients", {"data": []})
+    try:
+        dist = np.array(dist_doc["data"], dtype=np.float64).reshape(-1)
+    except (KeyError, TypeError, ValueError) as e:
+        raise IntrinsicsError(f"{path}: malformed distortion_coefficients: {e}") from None
+    if model not in _ROS_MODELS:
+        raise IntrinsicsError(
+            f"{path}: distortion model {model!r} is not supported (only plumb_bob and "
+            "rational_polynomial, which are OpenCV's model; fisheye/equidistant lenses need "
+            "cv2.fisheye)"
+        )
+    if not isinstance(width, (int, float)) or not isinstance(height, (int, float)):
+        raise IntrinsicsError(f"{path}: image_width/image_height must be numbers")
+    try:
+        return CameraIntrinsics(K=K, dist=dist, width=width, height=height)
+    except IntrinsicsError as e:
+        raise IntrinsicsError(f"{path}: {e}") from None
+
+
+def save_ros_yaml(intrinsics: CameraIntrinsics, path: str | Path, camera_name: str = "camera") -> None:
+    """Write intrinsics as a ROS ``camera_info`` YAML file (plumb_bob or rational_polynomial).
+
+    The rectification matrix is the identity and the projection matrix is ``[K | 0]``, as for a
+    monocular camera.
+    """
+    d = intrinsics.dist
+    if d.size <= 5:
+        model, n = "plumb_bob", 5
+    elif d.size <= 8:
+        model, n = "rational_polynomial", 8
+    else:
+        raise IntrinsicsError(
+            f"ROS camera_info holds at most 8 distortion coefficients, these intrinsics have {d.size}"
+        )
+    dist = np.zeros(n)
+    dist[: d.size] = d
+    if not re.fullmatch(r"[A-Za-z0-9_./-]+", camera_name):
+        raise IntrinsicsError(f"camera name {camera_name!r} must be letters, digits, _ . / -")
+    P = np.hstack([intrinsics.K, np.zeros((3, 1))])
+
+    def mat(name: str, m: np.ndarray) -> str:
+        rows, cols = (1, m.size) if m.ndim == 1 else m.shape
+        data = ", ".join(repr(float(v)) for v in m.reshape(-1))
+        return f"{name}:\n  rows: {rows}\n  cols: {cols}\n  data: [{data}]\n"
+
+    text = (
+        f"image_width: {intrinsics.width}\n"
+        f"image_height: {intrinsics.height}\n"
+        f"camera_name: {camera_name}\n"
+        + mat("camera_matrix", intrinsics.K)
+        + f"distortion_model: {model}\n"
+        + mat("distortion_coefficients", dist)
+        + mat("rectification_matrix", np.eye(3))
+        + mat("projection_matrix", P)
+    )
+    Path(path).write_text(text, encoding="utf-8")
+
+
+def _parse_scalar(s: str):
+    s = s.strip()
+    if len(s) >= 2 and s[0] == s[-1] and s[0] in "'\"":
+        return s[1:-1]
+    try:
+        return int(s)
+    except ValueError:
+        pass
+    try:
+        return float(s)
+    except ValueError:
+        return s
+
+
+def _strip_comment(line: str) -> str:
+    # '#' starts a comment only at the line start or after whitespace (YAML's rule)
+    m = re.search(r"(^|\s)#", line)
+    return line[: m.start()] if m else line
+
+
+def _parse_simple_yaml(text: str, path: Path) -> dict:
+    """Parse the two-level YAML subset camera_info files use.
+
+    Top-level ``key: scalar``, or ``key:`` followed by an indented mapping whose values are
+    scalars, flow lists ``[a, b, ...]`` (which may span lines) or block lists (``key:`` then
+    ``- item`` lines). Anything else is rejected with its line number rather than guessed at.
+    """
+    lines = [_strip_comment(line).rstrip() for line in text.splitlines()]
+    doc: dict = {}
+    mapping: dict | None = None  # the indented mapping under the last bare top-level key
+    block: list | None = None  # the block list under the last bare nested key
+    i = 0
+    while i < len(lines):
+        raw, lineno = lines[i], i + 1
+        i += 1
+        body = raw.strip()
+        if not body or body in ("---", "...") or body.startswith("%"):
+            continue  # blank, document markers, directives such as %YAML 1.0
+        indent = len(raw) - len(raw.lstrip(" "))
+        if body.startswith("- ") or body == "-":
+            if block is None or indent == 0:
+                raise IntrinsicsError(f"{path}:{lineno}: unexpected list item")
+            block.append(_parse_scalar(body[1:]))
+            continue
+        m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)\s*:(?:\s+(.*))?", body)
+        if not m:
+            raise IntrinsicsError(f"{path}:{lineno}: cannot parse {body!r} as camera_info YAML")
+        key, value = m.group(1), (m.group(2) or "").strip()
+        block = None
+        if indent == 0:
+            target, mapping = doc, None
+        elif mapping is not None:
+            target = mapping
+        else:
+            raise IntrinsicsError(f"{path}:{lineno}: unexpected indentation")
+        if value.startswith("["):
+            # a flow list may continue over several lines until its closing bracket
+            while "]" not in value and i < len(lines):
+                value += " " + lines[i].strip()
+                i += 1
+            if not value.endswith("]"):
+                raise IntrinsicsError(f"{path}:{lineno}: unterminated list for {key!r}")
+            inner = value[1:-1].strip()
+            target[key] = [_parse_scalar(v) for v in inner.split(",")] if inner else []
+        elif value:
+            target[key] = _parse_scalar(value)
+        elif indent == 0:
+            mapping = target[key] = {}
+        else:
+            block = target[key] = []
+    return doc
+
+
+# --- BOP ----------------------------------------------------------------------------------------
+
+
+def load_bop(
+    path: str | Path, *, image_id: int | None = None, image_size: tuple[int, int] | None = None
+) -> CameraIntrinsics:
+    """Read a BOP ``scene_camera.json`` entry or a BOP dataset ``camera.json``.
+
+    Args:
+        path: the JSON file.
+        image_id: which ``scene_camera.json`` entry; default: the only camera matrix the file
+            uses (an error if its entries differ).
+        image_size: (width, height) [px]; required for ``scene_camera.json``, which does not
+            record it (BOP's ``camera.json`` does).
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(_read_text(path))
+    except json.JSONDecodeError as e:
+        raise IntrinsicsError(f"{path}: not valid JSON: {e}") from None
+    if not isinstance(doc, dict):
+        raise IntrinsicsError(f"{path}: expected a JSON object")
+    if {"fx", "fy", "cx", "cy"} <= doc.keys():
+        K = [[doc["fx"], 0, doc["cx"]], [0, doc["fy"], doc["cy"]], [0, 0, 1]]
+        w, h = doc.get("width"), doc.get("height")
+        if w is None or h is None:
+            if image_size is None:
+                raise IntrinsicsError(f"{path}: no width/height; pass the image size")
+            w, h = image_size
+        return _bop_intrinsics(path, K, w, h)
+    entries = {k: v for k, v in doc.items() if isinstance(v, dict) and "cam_K" in v}
+    if not entries:
+        raise IntrinsicsError(
+            f"{path}: neither a BOP scene_camera.json (entries with cam_K) nor a BOP camera.json "
+            "(fx, fy, cx, cy)"
+        )
+    if image_id is not None:
+        if str(image_id) not in entries:
+            raise IntrinsicsError(f"{path}: no entry for image {image_id}")
+        entry = entries[str(image_id)]
+    else:
+        Ks = {tuple(v["cam_K"]) for v in entries.values()}
+        if len(Ks) > 1:
+            raise IntrinsicsError(
+                f"{path}: its {len(entries)} images use {len(Ks)} different camera matrices; "
+                "say which image with image_id"
+            )
+        entry = next(iter(entries.values()))
+    if image_size is None:
+        raise IntrinsicsError(
+            f"{path}: scene_camera.json does not record the image size; pass it (BOP's camera.json "
+            "lists width and height)"
+        )
+    try:
+        K = np.array(entry["cam_K"], dtype=np.float64).reshape(3, 3)
+    except (TypeError, ValueError) as e:
+        raise IntrinsicsError(f"{path}: cam_K must be 9 numbers: {e}") from None
+    return _bop_intrinsics(path, K, *image_size)
+
+
+def _bop_intrinsics(path: Path, K, w, h) -> CameraIntrinsics:
+    try:
+        return CameraIntrinsics(K=np.asarray(K, dtype=np.float64), width=w, height=h)
+    except (TypeError, ValueError) as e:
+        raise IntrinsicsError(f"{path}: {e}") from None

@@ -1,0 +1,126 @@
+"""PoseSession: loading checks, session options, inference and fixed-batch chunking."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from runtime.errors import PoselectrError
+from runtime.metadata import MetadataError
+from runtime.session import ModelLoadError, PoseSession
+
+
+@pytest.fixture
+def table():
+    return np.arange(36, dtype=np.float32).reshape(3, 12)
+
+
+def test_loads_metadata_and_infers_rows(model_factory, helpers, table):
+    meta = helpers.make_metadata(32, (1, 5, 9))
+    s = PoseSession(model_factory(table, meta))
+    assert s.metadata == meta
+    assert s.input_size == 32 and s.batch_size is None
+    out = s.infer(np.zeros((4, 3, 32, 32), np.float32), np.array([2, 0, 1, 2]))
+    assert out.dtype == np.float32 and out.shape == (4, 12)
+    np.testing.assert_array_equal(out, table[[2, 0, 1, 2]])
+    assert s.infer(np.zeros((0, 3, 32, 32), np.float32), np.zeros(0, np.int64)).shape == (0, 12)
+
+
+def test_session_options_for_low_latency(model_factory, table):
+    s = PoseSession(model_factory(table), threads=2, optimization="basic")
+    so = s._session.get_session_options()
+    assert so.intra_op_num_threads == 2
+    assert so.inter_op_num_threads == 1
+    assert str(so.execution_mode).endswith("ORT_SEQUENTIAL")
+    assert str(so.graph_optimization_level).endswith("ORT_ENABLE_BASIC")
+    assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    spin = PoseSession(model_factory(table), spinning=True)._session.get_session_options()
+    assert spin.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    assert s.providers == ["CPUExecutionProvider"]
+
+
+def test_fixed_batch_graph_runs_in_chunks(model_factory, helpers, table):
+    meta = helpers.make_metadata(16, (1, 2, 3))
+    for batch in (1, 2):
+        s = PoseSession(model_factory(table, meta, batch=batch))
+        assert s.batch_size == batch
+        idx = np.array([0, 2, 1, 1, 2])
+        out = s.infer(np.zeros((5, 3, 16, 16), np.float32), idx)
+        np.testing.assert_array_equal(out, table[idx])
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ModelLoadError, match="does not exist"):
+        PoseSession(tmp_path / "nope.onnx")
+    with pytest.raises(ModelLoadError, match="not a file"):
+        PoseSession(tmp_path)
+    (tmp_path / "empty.onnx").write_bytes(b"")
+    with pytest.raises(ModelLoadError, match="empty"):
+        PoseSession(tmp_path / "empty.onnx")
+
+
+def test_not_onnx_and_truncated(tmp_path, model_factory, table):
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\x89PNG this is not a model" * 20)
+    with pytest.raises(ModelLoadError, match="not a loadable ONNX model.*onnxruntime says"):
+        PoseSession(junk)
+    good = model_factory(table).read_bytes()
+    cut = tmp_path / "cut.onnx"
+    cut.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ModelLoadError, match="not a loadable ONNX model"):
+        PoseSession(cut)
+
+
+def test_without_our_metadata(model_factory, table):
+    path = model_factory(table, with_metadata=False, extra_props={"author": "someone"})
+    with pytest.raises(MetadataError, match="no 'poselectr' metadata.*found: author"):
+        PoseSession(path)
+
+
+def test_unknown_schema_version(model_factory, helpers, table):
+    d = json.loads(helpers.make_metadata().to_json())
+    d["schema_version"] = 99
+    with pytest.raises(MetadataError, match="schema version 99 is not supported"):
+        PoseSession(model_factory(table, metadata_json=json.dumps(d)))
+
+
+def test_malformed_metadata(model_factory, helpers, table):
+    with pytest.raises(MetadataError, match="not valid JSON"):
+        PoseSession(model_factory(table, metadata_json="{not json"))
+    bad = helpers.make_metadata(translation="polar")
+    with pytest.raises(MetadataError, match="translation mode 'polar'"):
+        PoseSession(model_factory(table, bad))
+    bad = helpers.make_metadata(std=(0.2, 0.0, 0.2))
+    with pytest.raises(MetadataError, match="std must be positive"):
+        PoseSession(model_factory(table, bad))
+
+
+def test_input_shape_disagrees_with_metadata(model_factory, helpers, table):
+    meta = helpers.make_metadata(64)
+    with pytest.raises(MetadataError, match="32x32 but its metadata says input_size 64"):
+        PoseSession(model_factory(table, meta, graph_size=32))
+
+
+def test_bad_options(model_factory, table):
+    path = model_factory(table)
+    with pytest.raises(ModelLoadError, match="threads"):
+        PoseSession(path, threads=-1)
+    with pytest.raises(ModelLoadError, match="optimization level 'max'"):
+        PoseSession(path, optimization="max")
+    with pytest.raises(ModelLoadError, match="NoSuchExecutionProvider not available"):
+        PoseSession(path, providers=["NoSuchExecutionProvider"])
+
+
+def test_infer_refuses_bad_inputs(model_factory, table):
+    s = PoseSession(model_factory(table))
+    x = np.zeros((2, 3, 32, 32), np.float32)
+    with pytest.raises(PoselectrError, match=r"shape \(B, 3, 32, 32\)"):
+        s.infer(np.zeros((2, 3, 16, 16), np.float32), np.zeros(2, np.int64))
+    with pytest.raises(PoselectrError, match="float32"):
+        s.infer(x.astype(np.float64), np.zeros(2, np.int64))
+    with pytest.raises(PoselectrError, match=r"shape \(2,\)"):
+        s.infer(x, np.zeros(3, np.int64))
+    with pytest.raises(PoselectrError, match=r"\[0, 1\)"):
+        s.infer(x, np.array([0, 1]))
