@@ -1,0 +1,113 @@
+"""The parity suite: PyTorch vs ONNX fp32 vs int8 on the same held-out crops.
+
+Per backend: ADD(-S) 0.1d accuracy per object and overall and its change against PyTorch; per
+exported backend, the pose drift against the PyTorch pose: ADD between the two poses [mm]
+(mean, p95, max), rotation drift [deg] and translation drift [mm]. Gates turn it into a check
+users can put in their own CI.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from poselectr import metrics
+from poselectr.evaluate import PoseRecord, Predictor, predict, score
+
+
+@dataclass
+class Gates:
+    max_add_drop: float | None = None  # accuracy points, any exported backend vs PyTorch
+    max_drift_mm: float | None = None  # mean ADD drift of the fp32 ONNX backend [mm]
+
+
+def drift(reference: list[PoseRecord], other: list[PoseRecord],
+          points: dict[int, np.ndarray]) -> dict:
+    """Pose drift of `other` against `reference` (same instances, same order)."""
+    rows = {}
+    by_obj: dict[int, list[tuple[float, float, float]]] = {}
+    for a, b in zip(reference, other, strict=True):
+        if (a.obj_id, a.scene_id, a.im_id) != (b.obj_id, b.scene_id, b.im_id):
+            raise ValueError("parity backends saw different instances")
+        by_obj.setdefault(a.obj_id, []).append((
+            metrics.add(b.R_est, b.t_est, a.R_est, a.t_est, points[a.obj_id]) * 1000.0,
+            metrics.rotation_error_deg(b.R_est, a.R_est),
+            metrics.translation_error(b.t_est, a.t_est) * 1000.0,
+        ))
+    every = [v for vs in by_obj.values() for v in vs]
+    for key, vals in [*by_obj.items(), ("all", every)]:
+        arr = np.array(vals).reshape(-1, 3)
+        rows[str(key)] = {
+            "add_mm_mean": float(arr[:, 0].mean()), "add_mm_p95": float(np.percentile(arr[:, 0], 95)),
+            "add_mm_max": float(arr[:, 0].max()), "rot_deg_mean": float(arr[:, 1].mean()),
+            "rot_deg_max": float(arr[:, 1].max()), "trans_mm_mean": float(arr[:, 2].mean()),
+            "trans_mm_max": float(arr[:, 2].max()), "n": len(arr),
+        }
+    return rows
+
+
+def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, objects,
+               points: dict[int, np.ndarray], gates: Gates) -> dict:
+    """Run every backend on the same crops; the first backend is the reference (PyTorch).
+
+    Args:
+        backends: name -> predictor, reference first.
+        batches_fn: () -> iterable of dataset batches (called once per backend).
+        translation: the model's translation mode.
+        objects: the model's objects; points: obj_id -> (m, 3) model points [m].
+    """
+    names = list(backends)
+    records = {n: predict(backends[n], batches_fn(), translation) for n in names}
+    summaries = {n: score(records[n], objects, points) for n in names}
+    ref = names[0]
+    report: dict = {"reference": ref, "backends": {}, "gates": {}, "passed": True}
+    for n in names:
+        entry = {"accuracy": {k: v["add_or_adds"] for k, v in summaries[n]["per_object"].items()},
+                 "mean_accuracy": summaries[n]["mean"]["add_or_adds"]}
+        entry["accuracy_change"] = entry["mean_accuracy"] - summaries[ref]["mean"]["add_or_adds"]
+        if n != ref:
+            entry["drift"] = drift(records[ref], records[n], points)
+        report["backends"][n] = entry
+    for n in names[1:]:
+        e = report["backends"][n]
+        if gates.max_add_drop is not None:
+            ok = -e["accuracy_change"] <= gates.max_add_drop
+            report["gates"][f"{n}: accuracy drop <= {gates.max_add_drop} pts"] = ok
+            report["passed"] &= ok
+        if gates.max_drift_mm is not None and "int8" not in n:
+            ok = e["drift"]["all"]["add_mm_mean"] <= gates.max_drift_mm
+            report["gates"][f"{n}: mean ADD drift <= {gates.max_drift_mm} mm"] = ok
+            report["passed"] &= ok
+    report["n"] = len(records[ref])
+    return report
+
+
+def parity_markdown(report: dict) -> str:
+    names = list(report["backends"])
+    objs = list(report["backends"][names[0]]["accuracy"])
+    lines = ["| object | " + " | ".join(f"{n} ADD(-S) [%]" for n in names) + " |",
+             "|---|" + "---:|" * len(names)]
+    for o in objs:
+        lines.append(f"| {o} | " + " | ".join(
+            f"{report['backends'][n]['accuracy'][o]:.1f}" for n in names) + " |")
+    lines.append("| **mean** | " + " | ".join(
+        f"{report['backends'][n]['mean_accuracy']:.1f} ({report['backends'][n]['accuracy_change']:+.1f})"
+        for n in names) + " |")
+    lines += ["", "| backend vs " + report["reference"] + " | ADD drift mean [mm] | p95 [mm] | "
+              "max [mm] | rot drift mean [deg] | trans drift mean [mm] |", "|---|---:|---:|---:|---:|---:|"]
+    for n in names[1:]:
+        d = report["backends"][n]["drift"]["all"]
+        lines.append(f"| {n} | {d['add_mm_mean']:.4f} | {d['add_mm_p95']:.4f} | {d['add_mm_max']:.4f}"
+                     f" | {d['rot_deg_mean']:.4f} | {d['trans_mm_mean']:.4f} |")
+    if report["gates"]:
+        lines += ["", *[f"- {'PASS' if ok else 'FAIL'}: {g}" for g, ok in report["gates"].items()]]
+    return "\n".join(lines) + "\n"
+
+
+def save_report(report: dict, out_prefix: Path) -> None:
+    out_prefix.parent.mkdir(parents=True, exist_ok=True)
+    out_prefix.with_suffix(".json").write_text(json.dumps(report, indent=1))
+    out_prefix.with_suffix(".md").write_text(parity_markdown(report))

@@ -1,0 +1,138 @@
+"""int8 static quantization with ONNX Runtime: QDQ, per-channel int8 weights, uint8 activations.
+
+Only Conv, MatMul and Gemm are quantized: they carry nearly all the MACs, and everything else
+(sparsemax's TopK/CumSum/ReduceMax, LayerNorm, softmax, the Legendre propagation's reshapes)
+stays float. The pose head is excluded by default: its 12 outputs mix rotation entries in
+[-1, 1] with translation codes on other scales, and one per-tensor activation scale across them
+costs far more accuracy than the head's few MACs are worth (measured: docs/RESULTS.md).
+Activations uint8 with int8 weights (u8s8) is the combination that ran fastest on this CPU
+(s8s8 and the QOperator format both ran slower or drifted more: ../shared/DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from runtime.errors import PoselectrError
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, ModelMetadata
+
+METHODS = ("minmax", "percentile", "entropy")
+QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
+DEFAULT_FLOAT_SCOPES = ("/head/",)
+
+
+@dataclass
+class QuantizeResult:
+    path: Path
+    method: str
+    excluded_nodes: list[str]
+    quantized_nodes: int
+
+
+class ArrayReader:
+    """onnxruntime CalibrationDataReader over (N,3,S,S) images and (N,) object indices."""
+
+    def __init__(self, images: np.ndarray, obj_index: np.ndarray, batch_size: int = 1) -> None:
+        self.images, self.obj_index, self.batch_size = images, obj_index, batch_size
+        self.pos = 0
+
+    def get_next(self) -> dict | None:
+        if self.pos >= len(self.images):
+            return None
+        sl = slice(self.pos, self.pos + self.batch_size)
+        self.pos += self.batch_size
+        return {INPUT_IMAGE: self.images[sl].astype(np.float32),
+                INPUT_OBJECT: self.obj_index[sl].astype(np.int64)}
+
+    def rewind(self) -> None:
+        self.pos = 0
+
+    def __iter__(self):
+        self.rewind()
+        return iter(self.get_next, None)
+
+
+def quantizable_nodes(model_path: str | Path) -> list[str]:
+    """Names of the Conv/MatMul/Gemm nodes of an fp32 model, in graph order."""
+    proto = onnx.load(str(model_path))
+    return [n.name for n in proto.graph.node if n.op_type in QUANTIZED_OPS]
+
+
+def default_float_nodes(model_path: str | Path) -> list[str]:
+    """Nodes kept float by default: the pose head (see module doc)."""
+    return [n for n in quantizable_nodes(model_path) if any(s in n for s in DEFAULT_FLOAT_SCOPES)]
+
+
+def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarray,
+                  obj_index: np.ndarray, method: str = "minmax",
+                  exclude: Sequence[str] | None = None, percentile: float = 99.999) -> QuantizeResult:
+    """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
+
+    Args:
+        fp32_path: model written by `export_onnx`.
+        out_path: the int8 model, written atomically.
+        images: (N, 3, S, S) float32 calibration crops, preprocessed as the runtime does.
+        obj_index: (N,) int64 object indices of those crops.
+        method: "minmax", "percentile" or "entropy".
+        exclude: node names kept float; None means `default_float_nodes`.
+    """
+    from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType,
+                                          quantize_static)
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from export.onnx_export import set_metadata, write_model_atomic
+
+    if method not in METHODS:
+        raise PoselectrError(f"unknown calibration method {method!r}; use {', '.join(METHODS)}")
+    if len(images) == 0:
+        raise PoselectrError("the calibration set is empty; give --calib a folder or dataset "
+                             "with images (a few hundred crops is typical)")
+    meta = read_metadata(fp32_path)
+    if images.shape[1:] != (3, meta.input_size, meta.input_size):
+        raise PoselectrError(
+            f"calibration crops are {tuple(images.shape[1:])} but the model takes "
+            f"(3, {meta.input_size}, {meta.input_size}); rebuild the calibration set for it"
+        )
+    exclude = list(default_float_nodes(fp32_path) if exclude is None else exclude)
+    calib = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+             "entropy": CalibrationMethod.Entropy}[method]
+    extra = {"ActivationSymmetric": False, "WeightSymmetric": True}
+    if method == "percentile":
+        extra["CalibPercentile"] = percentile
+    if method == "entropy":
+        # ORT's default 128 bins make Entropy degenerate to MinMax; 2048 is TensorRT's choice.
+        extra["CalibNumBins"] = 2048
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+        q = Path(tmp) / "q.onnx"
+        quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
+                        quant_format=QuantFormat.QDQ, op_types_to_quantize=list(QUANTIZED_OPS),
+                        per_channel=True, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
+                        calibrate_method=calib, extra_options=extra)
+        proto = onnx.load(str(q))
+    set_metadata(proto, _with_precision(meta, "int8"))
+    write_model_atomic(proto, out_path)
+    quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")
+    return QuantizeResult(Path(out_path), method, exclude, quantized)
+
+
+def read_metadata(path: str | Path) -> ModelMetadata:
+    proto = onnx.load(str(path), load_external_data=False)
+    for p in proto.metadata_props:
+        if p.key == METADATA_KEY:
+            return ModelMetadata.from_json(p.value)
+    raise PoselectrError(f"{path} has no poselectr metadata; export it with `poselectr export`")
+
+
+def _with_precision(meta: ModelMetadata, precision: str) -> ModelMetadata:
+    from dataclasses import replace
+
+    return replace(meta, precision=precision)

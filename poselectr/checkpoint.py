@@ -1,0 +1,93 @@
+"""Checkpoints: written atomically, loaded without unpickling code.
+
+A checkpoint is a plain dict of tensors and JSON-able values, so `torch.load(weights_only=True)`
+reads it: the config as a dict, the model (and optionally optimizer) state, the epoch, the
+training history and the objects the model was trained on (ids, names, diameters [m],
+symmetry, 3D boxes [m]) so evaluation and export need nothing else.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from poselectr.config import Config, ConfigError
+from runtime.errors import PoselectrError
+
+FORMAT = "poselectr-checkpoint-1"
+
+
+def atomic_write_bytes(path: Path, write) -> None:
+    """Call `write(file)` on a temporary file beside `path`, fsync, then rename over `path`.
+
+    A crash at any point leaves either the old file or the new one, never half of one.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write a checkpoint dict atomically (see module doc for its keys)."""
+    payload = {"format": FORMAT, **payload}
+    atomic_write_bytes(Path(path), lambda f: torch.save(payload, f))
+
+
+def load_checkpoint(path: str | Path, expect_preset: str | None = None) -> dict[str, Any]:
+    """Load a checkpoint safely (`weights_only=True`) and check what it is.
+
+    Raises:
+        PoselectrError: missing file, not a poselectr checkpoint, or of another preset.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise PoselectrError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, pickle with code, plain garbage...
+        raise PoselectrError(
+            f"{path} is not a readable poselectr checkpoint ({type(e).__name__}: "
+            f"{str(e).splitlines()[0][:200]}); it may be truncated or from another tool"
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise PoselectrError(f"{path} is not a poselectr checkpoint (format {FORMAT} expected)")
+    try:
+        cfg = Config.from_dict(ckpt["config"])
+    except (KeyError, TypeError, ConfigError) as e:
+        raise PoselectrError(f"{path} holds an unreadable config: {e}") from None
+    if expect_preset is not None and cfg.preset != expect_preset:
+        raise PoselectrError(
+            f"{path} is a {cfg.preset!r} checkpoint but preset {expect_preset!r} was asked for; "
+            f"pass --preset {cfg.preset} or another checkpoint"
+        )
+    ckpt["config_obj"] = cfg
+    return ckpt
+
+
+def model_from_checkpoint(path: str | Path, expect_preset: str | None = None):
+    """(model in eval mode, Config, checkpoint dict) from a checkpoint file."""
+    from poselectr.models import build_model
+
+    ckpt = load_checkpoint(path, expect_preset)
+    cfg: Config = ckpt["config_obj"]
+    model = build_model(cfg.model)
+    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    if missing or unexpected:
+        raise PoselectrError(
+            f"{path}: weights do not fit the {cfg.preset}/{cfg.variant} model "
+            f"(missing {missing[:4]}, unexpected {unexpected[:4]})"
+        )
+    return model.eval(), cfg, ckpt

@@ -1,0 +1,103 @@
+"""Export mechanics on a tiny random-weight model (the parity suite uses the trained one)."""
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from export.onnx_export import export_onnx
+from export.quantize import quantize_int8, read_metadata
+from poselectr.config import make_config
+from poselectr.layers import legendre_basis, grid_laplacian
+from poselectr.models import build_model
+from runtime.errors import PoselectrError
+from runtime.metadata import ModelMetadata, ObjectInfo
+
+
+def _tiny(variant="full"):
+    cfg = make_config("edge", variant, input_size=64, dim=32, heads=2, head_hidden=32,
+                      num_objects=2)
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    objects = tuple(ObjectInfo(i + 1, f"obj{i + 1}", 0.1, i == 1, (-0.05,) * 3, (0.1,) * 3)
+                    for i in range(2))
+    return model, ModelMetadata(input_size=64, objects=objects, preset="edge", variant=variant)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    model, meta = _tiny()
+    path = tmp_path_factory.mktemp("exp") / "m.onnx"
+    info = export_onnx(model, meta, path)
+    return model, meta, path, info
+
+
+def test_export_writes_pinned_opset_metadata_and_matches_torch(exported):
+    model, meta, path, info = exported
+    proto = onnx.load(str(path))
+    assert [o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")] == [17]
+    assert read_metadata(path) == meta
+    assert info.max_abs_diff_vs_torch < 1e-4
+    assert info.nodes_after_simplify < info.nodes_before_simplify
+
+
+def test_polynomials_are_constant_initializers_and_sparsemax_is_standard_ops(exported):
+    model, meta, path, _ = exported
+    proto = onnx.load(str(path))
+    ops = {n.op_type for n in proto.graph.node}
+    assert {"TopK", "CumSum", "ReduceMax"} <= ops
+    assert all(n.domain in ("", "ai.onnx") for n in proto.graph.node)
+    expected = legendre_basis(grid_laplacian(2, 2), 3).reshape(-1, 4)
+    inits = [onnx.numpy_helper.to_array(i) for i in proto.graph.initializer]
+    assert any(a.shape == expected.shape and np.allclose(a, expected, atol=1e-6) for a in inits)
+
+
+def test_dynamic_batch(exported):
+    import onnxruntime as ort
+
+    model, meta, path, _ = exported
+    sess = ort.InferenceSession(str(path))
+    x = np.random.default_rng(0).normal(size=(3, 3, 64, 64)).astype(np.float32)
+    idx = np.array([0, 1, 1])
+    out = sess.run(None, {"image": x, "obj_index": idx})[0]
+    with torch.no_grad():
+        ref = model(torch.from_numpy(x), torch.from_numpy(idx)).numpy()
+    np.testing.assert_allclose(out, ref, atol=1e-4)
+
+
+def test_bad_opset_is_named(tmp_path):
+    model, meta = _tiny()
+    with pytest.raises(PoselectrError, match="opset 9"):
+        export_onnx(model, meta, tmp_path / "m.onnx", opset=9)
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_interrupted_write_leaves_no_partial_model(tmp_path, monkeypatch):
+    model, meta = _tiny()
+    import poselectr.checkpoint as ck
+
+    def power_cut(fd):  # the bytes are in the temporary file, not yet on disk under its name
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ck.os, "fsync", power_cut)
+    with pytest.raises(KeyboardInterrupt):
+        export_onnx(model, meta, tmp_path / "m.onnx")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_int8_quantizes_convs_keeps_head_float_and_checks_calibration(exported, tmp_path):
+    model, meta, path, _ = exported
+    rng = np.random.default_rng(0)
+    imgs = rng.normal(size=(8, 3, 64, 64)).astype(np.float32)
+    res = quantize_int8(path, tmp_path / "m.int8.onnx", imgs, np.zeros(8, np.int64))
+    proto = onnx.load(str(res.path))
+    q_inputs = {i for n in proto.graph.node if n.op_type == "DequantizeLinear" for i in n.output}
+    head = [n for n in proto.graph.node if n.name.startswith("/head/") and n.op_type == "Gemm"]
+    assert head and not any(set(n.input) & q_inputs for n in head)
+    convs = [n for n in proto.graph.node if n.op_type == "Conv"]
+    assert convs and all(set(n.input) & q_inputs for n in convs)
+    assert read_metadata(res.path).precision == "int8"
+    with pytest.raises(PoselectrError, match="empty"):
+        quantize_int8(path, tmp_path / "x.onnx", imgs[:0], np.zeros(0, np.int64))
+    with pytest.raises(PoselectrError, match="rebuild the calibration set"):
+        quantize_int8(path, tmp_path / "x.onnx", imgs[:, :, :32, :32], np.zeros(8, np.int64))
