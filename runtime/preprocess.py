@@ -1,0 +1,240 @@
+"""Frames to network inputs: checks, undistortion, square crops, colour order, normalization.
+
+Accepted frames (anything else is refused with `FrameError`):
+
+* shape (H, W) or (H, W, 1) grey, converted to BGR; (H, W, 3) BGR; (H, W, 4) BGRA, alpha dropped;
+* dtype uint8; uint16 taken as full-range 16-bit (as PNG/TIFF store it) and scaled by
+  255/65535 (logged once: 10/12-bit sensors in 16-bit containers will look dark); float32/64
+  only when every value is finite and in [0, 1], scaled by 255. Other dtypes are refused rather
+  than guessed at, since a wrong scale gives plausible-looking but wrong poses.
+
+Boxes are (x, y, w, h) [px] in the (undistorted) frame; each becomes the square crop
+``geometry.square_box(x, y, w, h, crop_scale)`` that training used. Undistortion keeps K as the
+new camera matrix, so the same K decodes poses and box coordinates barely move for mild lenses.
+Crop pixels outside the frame are black.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from runtime.errors import PoselectrError
+from runtime.geometry import crop_matrix, square_box
+from runtime.intrinsics import CameraIntrinsics
+from runtime.metadata import ModelMetadata
+
+log = logging.getLogger(__name__)
+
+Box = tuple[float, float, float, float]  # (x, y, w, h) [px], top-left corner and size
+
+
+class FrameError(PoselectrError, ValueError):
+    """A frame or crop box that cannot be turned into a network input."""
+
+
+def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
+    """Check a frame and convert it to (H, W, 3) uint8 BGR (see the module docstring's rules).
+
+    Args:
+        image: (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) frame.
+
+    Returns:
+        (H, W, 3) uint8 BGR; the input itself when it already is one.
+
+    Raises:
+        FrameError: not an array, empty, wrong shape, channel count or dtype, NaN/inf, or
+            float values outside [0, 1].
+    """
+    if not isinstance(image, np.ndarray):
+        raise FrameError(f"frame must be a numpy array, got {type(image).__name__}")
+    if image.size == 0:
+        raise FrameError(f"frame is empty (shape {image.shape})")
+    if image.ndim not in (2, 3):
+        raise FrameError(f"frame must be (H, W) or (H, W, C), got shape {image.shape}")
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    if channels not in (1, 3, 4):
+        raise FrameError(
+            f"frame has {channels} channels; accepted are 1 (grey), 3 (BGR) and 4 (BGRA)"
+        )
+    image = _to_uint8(image)
+    if channels == 1:
+        return cv2.cvtColor(image.reshape(image.shape[:2]), cv2.COLOR_GRAY2BGR)
+    if channels == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    return image
+
+
+_warned_uint16 = False
+
+
+def _to_uint8(image: np.ndarray) -> np.ndarray:
+    global _warned_uint16
+    if image.dtype == np.uint8:
+        return image
+    if image.dtype == np.uint16:
+        if not _warned_uint16:
+            log.warning("16-bit frames are scaled to 8 bits by 255/65535 (full-range assumed)")
+            _warned_uint16 = True
+        return cv2.convertScaleAbs(image, alpha=255.0 / 65535.0)
+    if image.dtype in (np.float32, np.float64):
+        if not np.all(np.isfinite(image)):
+            raise FrameError("frame contains NaN or inf")
+        lo, hi = float(image.min()), float(image.max())
+        if lo < 0.0 or hi > 1.0:
+            raise FrameError(
+                f"float frames must lie in [0, 1], this one spans [{lo:.4g}, {hi:.4g}]; "
+                "pass uint8 images, or scale to [0, 1]"
+            )
+        return np.rint(image * 255.0).astype(np.uint8)
+    raise FrameError(f"frame dtype {image.dtype} is not supported (uint8, uint16, float32/64 in [0, 1])")
+
+
+class Undistorter:
+    """Undistorts frames of one camera, with the remap tables computed once per frame size."""
+
+    def __init__(self, intrinsics: CameraIntrinsics) -> None:
+        self.intrinsics = intrinsics
+        # per frame size: the scaled intrinsics and their remap tables (None: no distortion)
+        self._maps: dict[tuple[int, int], tuple[CameraIntrinsics, tuple | None]] = {}
+
+    def intrinsics_for(self, width: int, height: int) -> CameraIntrinsics:
+        """The intrinsics scaled to a frame size (IntrinsicsError for another aspect ratio)."""
+        if (width, height) in self._maps:
+            return self._maps[(width, height)][0]
+        return self.intrinsics.scaled_to(width, height)
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """Undistort a (H, W, 3) frame; K stays the camera matrix of the result."""
+        h, w = image.shape[:2]
+        entry = self._maps.get((w, h))
+        if entry is None:
+            cam = self.intrinsics.scaled_to(w, h)
+            maps = None
+            if cam.has_distortion:
+                # fixed-point maps remap about twice as fast as float ones, to 1/32 px
+                maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)
+            entry = self._maps[(w, h)] = (cam, maps)
+        maps = entry[1]
+        if maps is None:
+            return image
+        return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def check_box(box: Sequence[float], width: int, height: int) -> Box:
+    """Validate a (x, y, w, h) [px] box against a frame of `width` x `height`.
+
+    Boxes reaching past the frame edge are fine (their crop is padded); boxes of zero area or
+    not overlapping the frame are refused.
+    """
+    try:
+        x, y, w, h = (float(v) for v in box)
+    except (TypeError, ValueError):
+        raise FrameError(f"a box is 4 numbers (x, y, w, h) [px], got {box!r}") from None
+    if not all(np.isfinite((x, y, w, h))):
+        raise FrameError(f"box {box!r} contains NaN or inf")
+    if w <= 0 or h <= 0:
+        raise FrameError(f"box (x={x:g}, y={y:g}, w={w:g}, h={h:g}) has zero or negative area")
+    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
+        raise FrameError(
+            f"box (x={x:g}, y={y:g}, w={w:g}, h={h:g}) lies outside the {width}x{height} frame"
+        )
+    return (x, y, w, h)
+
+
+def crop(image: np.ndarray, square: np.ndarray, size: int) -> np.ndarray:
+    """Resample the square box `square` = (cx, cy, side) [px] of `image` to `size` x `size`.
+
+    Uses `geometry.crop_matrix`, the same map training crops with, so that decoding a crop's
+    translation code sees the geometry the network was trained on.
+    """
+    M = crop_matrix(square, size)
+    return cv2.warpAffine(
+        image, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
+
+
+class Normalizer:
+    """(B, S, S, 3) uint8 BGR crops -> (B, 3, S, S) float32 network input, per the metadata."""
+
+    def __init__(self, metadata: ModelMetadata) -> None:
+        if metadata.colour not in ("RGB", "BGR"):
+            raise FrameError(f"model colour order {metadata.colour!r} is not RGB or BGR")
+        mean = np.asarray(metadata.mean, dtype=np.float32)
+        std = np.asarray(metadata.std, dtype=np.float32)
+        self.rgb = metadata.colour == "RGB"
+        # (x / 255 - mean) / std as one multiply-add per channel, in the model's channel order
+        self.scale = (1.0 / (255.0 * std)).reshape(1, 3, 1, 1)
+        self.offset = (-mean / std).reshape(1, 3, 1, 1)
+
+    def __call__(self, crops: np.ndarray) -> np.ndarray:
+        x = crops[..., ::-1] if self.rgb else crops  # frames are BGR
+        x = np.ascontiguousarray(x.transpose(0, 3, 1, 2), dtype=np.float32)
+        x *= self.scale
+        x += self.offset
+        return x
+
+
+class Preprocessor:
+    """Frames and boxes to a batch for `PoseSession.infer`.
+
+    Args:
+        metadata: the model's metadata (input size, crop scale, colour order, mean/std).
+        intrinsics: the camera; with `undistort`, frames are undistorted before cropping.
+        undistort: whether to undistort (frames already rectified need not be).
+    """
+
+    def __init__(
+        self,
+        metadata: ModelMetadata,
+        intrinsics: CameraIntrinsics | None = None,
+        undistort: bool = True,
+    ) -> None:
+        self.metadata = metadata
+        self.size = metadata.input_size
+        self.normalize = Normalizer(metadata)
+        self.undistorter = Undistorter(intrinsics) if intrinsics is not None and undistort else None
+
+    def prepare_frame(self, image: np.ndarray) -> np.ndarray:
+        """Check, convert and undistort a frame -> (H, W, 3) uint8 BGR."""
+        image = to_bgr_uint8(image)
+        if self.undistorter is not None:
+            image = self.undistorter(image)
+        return image
+
+    def crop_boxes(
+        self, image: np.ndarray, boxes: Sequence[Box] | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Crop and normalize boxes of a prepared frame.
+
+        Args:
+            image: (H, W, 3) uint8 BGR frame from `prepare_frame`.
+            boxes: (x, y, w, h) [px] boxes; None for one crop of the whole frame (the square
+                around it, no crop_scale margin).
+
+        Returns:
+            batch: (B, 3, S, S) float32 network input.
+            squares: (B, 3) square crop boxes (cx, cy, side) [px] for decoding.
+        """
+        h, w = image.shape[:2]
+        if boxes is None:
+            squares = [square_box(0.0, 0.0, float(w), float(h), 1.0)]
+        else:
+            scale = self.metadata.crop_scale
+            squares = [square_box(*check_box(b, w, h), scale) for b in boxes]
+        S = self.size
+        crops = np.empty((len(squares), S, S, 3), dtype=np.uint8)
+        for i, sq in enumerate(squares):
+            crops[i] = crop(image, sq, S)
+        return self.normalize(crops), np.array(squares, dtype=np.float64).reshape(-1, 3)
+
+    def __call__(
+        self, image: np.ndarray, boxes: Sequence[Box] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`prepare_frame` then `crop_boxes`: returns (batch, squares, prepared frame)."""
+        frame = self.prepare_frame(image)
+        batch, squares = self.crop_boxes(frame, boxes)
+        return batch, squares, frame

@@ -1,0 +1,82 @@
+"""Postprocessing: outputs to poses, invalid outputs flagged, the SO(3) property."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from runtime.geometry import encode_translation, square_box
+from runtime.postprocess import Detection, decode_outputs
+
+K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+
+
+def test_site_code_decodes_to_the_pose(helpers):
+    meta = helpers.make_metadata(32, (3, 7), translation="site")
+    R = helpers.rotation(0.3, -1.1, 2.0)
+    t = np.array([0.05, -0.03, 0.8])
+    box = (300.0, 200.0, 60.0, 50.0)
+    sq = square_box(*box, meta.crop_scale)
+    code = np.concatenate([R.reshape(-1), encode_translation(t, K, sq, "site")])[None]
+    (pose,) = decode_outputs(code, [Detection(7, box, 0.9)], sq[None], K, meta)
+    assert pose.valid and pose.obj_id == 7 and pose.name == "obj_000007" and pose.score == 0.9
+    np.testing.assert_allclose(pose.R, R, atol=1e-12)
+    np.testing.assert_allclose(pose.t, t, atol=1e-12)
+    assert pose.box == box and np.allclose(pose.crop, sq)
+
+
+def test_scaled_rotation_block_projects_to_the_rotation(helpers):
+    meta = helpers.make_metadata(translation="absolute")
+    R = helpers.rotation(1.0, 0.2, -0.4)
+    noisy = 3.0 * R + 1e-3 * np.random.default_rng(0).standard_normal((3, 3))
+    out = np.concatenate([noisy.reshape(-1), [0.0, 0.0, 0.5]])[None]
+    (pose,) = decode_outputs(out, [Detection(1, None)], np.array([[32, 24, 64.0]]), K, meta)
+    assert pose.valid
+    np.testing.assert_allclose(pose.R, R, atol=1e-3)
+    np.testing.assert_array_equal(pose.t, [0.0, 0.0, 0.5])
+
+
+def test_non_finite_and_impossible_outputs_are_flagged(helpers):
+    meta = helpers.make_metadata(translation="absolute")
+    good = np.concatenate([np.eye(3).reshape(-1), [0.0, 0.0, 1.0]])
+    rows = np.stack([good, good, good, good, good])
+    rows[1, 4] = np.nan
+    rows[2, 10] = np.inf
+    rows[3, 11] = -0.2  # behind the camera
+    rows[4, :9] = 0.0  # no rotation at all
+    dets = [Detection(1, (0.0, 0.0, 10.0, 10.0))] * 5
+    poses = decode_outputs(rows, dets, np.tile([[5.0, 5.0, 12.0]], (5, 1)), K, meta)
+    assert [p.valid for p in poses] == [True, False, False, False, False]
+    assert "NaN or inf" in poses[1].reason and "NaN or inf" in poses[2].reason
+    assert "in front of the camera" in poses[3].reason
+    assert "all zeros" in poses[4].reason
+    for p in poses[1:]:
+        assert np.isnan(p.R).all() and np.isnan(p.t).all()
+    np.testing.assert_array_equal(poses[0].R, np.eye(3))
+    # JSON output stays strict JSON: an invalid pose has null R and t
+    text = json.dumps([p.to_dict() for p in poses], allow_nan=False)
+    back = json.loads(text)
+    assert back[1]["R"] is None and back[1]["t"] is None and "NaN" in back[1]["reason"]
+    assert back[0]["t"] == [0.0, 0.0, 1.0] and back[1]["valid"] is False
+
+
+@settings(max_examples=300, deadline=None)
+@given(arrays(np.float32, 12, elements=st.floats(width=32, allow_nan=False, allow_infinity=False)))
+def test_any_finite_output_gives_a_rotation_or_a_flag(helpers, out):
+    meta = helpers.make_metadata(translation="absolute")
+    (pose,) = decode_outputs(out[None], [Detection(1, None)], np.array([[32, 24, 64.0]]), K, meta)
+    rot_norm = np.linalg.norm(out[:9].astype(np.float64))
+    if rot_norm < 1e-12:
+        assert not pose.valid and "all zeros" in pose.reason
+        return
+    if not out[11] > 0:
+        assert not pose.valid and "in front of the camera" in pose.reason
+        return
+    assert pose.valid
+    R = pose.R
+    assert abs(np.linalg.det(R) - 1.0) < 1e-5
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)

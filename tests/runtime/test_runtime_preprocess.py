@@ -1,0 +1,142 @@
+"""Preprocessing: frame checks and conversions, boxes, crops, normalization, undistortion."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime.intrinsics import CameraIntrinsics
+from runtime.preprocess import (
+    FrameError,
+    Normalizer,
+    Preprocessor,
+    Undistorter,
+    check_box,
+    crop,
+    to_bgr_uint8,
+)
+
+K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def test_bgr_uint8_passes_through():
+    img = np.random.default_rng(0).integers(0, 256, (4, 5, 3), dtype=np.uint8)
+    assert to_bgr_uint8(img) is img
+
+
+def test_grey_and_bgra_are_converted():
+    grey = np.arange(20, dtype=np.uint8).reshape(4, 5)
+    for g in (grey, grey[..., None]):
+        out = to_bgr_uint8(g)
+        assert out.shape == (4, 5, 3)
+        assert all(np.array_equal(out[..., c], grey) for c in range(3))
+    bgra = np.dstack([np.full((4, 5), v, np.uint8) for v in (10, 20, 30, 40)])
+    out = to_bgr_uint8(bgra)
+    assert out.shape == (4, 5, 3) and out[0, 0].tolist() == [10, 20, 30]
+
+
+def test_uint16_and_float_scaling():
+    u16 = np.array([[0, 257, 65535]], np.uint16)[..., None].repeat(3, axis=2)
+    assert to_bgr_uint8(u16)[0, :, 0].tolist() == [0, 1, 255]
+    f = np.array([[0.0, 0.5, 1.0]], np.float32)[..., None].repeat(3, axis=2)
+    assert to_bgr_uint8(f)[0, :, 0].tolist() == [0, 128, 255]
+
+
+@pytest.mark.parametrize(
+    "image, message",
+    [
+        (np.zeros((0, 5, 3), np.uint8), "empty"),
+        (np.zeros((4, 5, 2), np.uint8), "2 channels"),
+        (np.zeros((4, 5, 3, 1), np.uint8), "shape"),
+        (np.zeros(7, np.uint8), "shape"),
+        (np.zeros((4, 5, 3), np.int32), "dtype int32"),
+        (np.full((4, 5, 3), 2.0, np.float32), r"\[0, 1\]"),
+        (np.full((4, 5, 3), -0.1), r"\[0, 1\]"),
+        (np.array([[[0.5, np.nan, 0.5]]], np.float32), "NaN"),
+        (np.array([[[0.5, np.inf, 0.5]]]), "NaN or inf"),
+        ([[1, 2, 3]], "numpy array"),
+    ],
+)
+def test_bad_frames_are_refused(image, message):
+    with pytest.raises(FrameError, match=message):
+        to_bgr_uint8(image)
+
+
+def test_boxes_checked():
+    assert check_box((-10, -10, 20, 20), 64, 48) == (-10.0, -10.0, 20.0, 20.0)  # partly outside: ok
+    for box, message in [
+        ((0, 0, 0, 10), "zero or negative area"),
+        ((0, 0, 10, -1), "zero or negative area"),
+        ((64, 0, 10, 10), "outside the 64x48 frame"),
+        ((-20, 0, 20, 10), "outside"),
+        ((0, 48, 5, 5), "outside"),
+        ((0, np.nan, 5, 5), "NaN"),
+        ((0, 0, 5), "4 numbers"),
+    ]:
+        with pytest.raises(FrameError, match=message):
+            check_box(box, 64, 48)
+
+
+def test_crop_takes_the_box_region():
+    img = np.random.default_rng(1).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    # side 16 at scale 1: crop_matrix is a pure shift, so the crop is the pixels themselves
+    out = crop(img, np.array([30.0, 20.0, 16.0]), 16)
+    np.testing.assert_array_equal(out, img[12:28, 22:38])
+    # beyond the frame edge: black padding
+    out = crop(img, np.array([0.0, 0.0, 16.0]), 16)
+    assert not out[:8].any() and not out[:, :8].any()
+    np.testing.assert_array_equal(out[8:, 8:], img[:8, :8])
+
+
+def test_normalizer_matches_float64_reference(helpers):
+    rng = np.random.default_rng(2)
+    crops = rng.integers(0, 256, (2, 8, 8, 3), dtype=np.uint8)
+    for colour in ("RGB", "BGR"):
+        meta = helpers.make_metadata(8, colour=colour, mean=(0.1, 0.2, 0.3), std=(0.5, 0.25, 0.125))
+        x = Normalizer(meta)(crops)
+        assert x.dtype == np.float32 and x.shape == (2, 3, 8, 8) and x.flags.c_contiguous
+        ordered = crops[..., ::-1] if colour == "RGB" else crops
+        ref = (ordered / 255.0 - np.array(meta.mean)) / np.array(meta.std)
+        np.testing.assert_allclose(x, ref.transpose(0, 3, 1, 2), rtol=1e-5, atol=1e-5)
+
+
+def test_preprocessor_batches_boxes_and_whole_frame(helpers):
+    meta = helpers.make_metadata(16, crop_scale=1.5)
+    pre = Preprocessor(meta)
+    img = np.zeros((48, 64, 3), np.uint8)
+    batch, squares, frame = pre(img, [(10, 10, 8, 4), (20, 30, 6, 12)])
+    assert batch.shape == (2, 3, 16, 16) and batch.dtype == np.float32
+    np.testing.assert_allclose(squares, [[14, 12, 12], [23, 36, 18]])
+    batch, squares, _ = pre(img, None)
+    # whole frame: the square around it, no crop_scale margin
+    np.testing.assert_allclose(squares, [[32, 24, 64]])
+    with pytest.raises(FrameError, match="outside"):
+        pre(img, [(100, 100, 5, 5)])
+
+
+def test_undistortion_moves_points_to_the_pinhole_projection():
+    dist = np.array([-0.3, 0.1, 0.001, -0.002, 0.0])
+    cam = CameraIntrinsics(K=K, dist=dist, width=640, height=480)
+    X = np.array([[0.25, -0.18, 0.5]])  # a point well off-centre, where distortion is large
+    distorted, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, dist)
+    u, v = distorted.reshape(2)
+    img = np.zeros((480, 640, 3), np.uint8)
+    cv2.circle(img, (int(round(u)), int(round(v))), 3, (255, 255, 255), -1)
+    und = Undistorter(cam)
+    out = und(img)
+    ys, xs = np.nonzero(out[..., 0] > 128)
+    ideal = (K @ X[0])[:2] / X[0, 2]
+    assert np.hypot(u - ideal[0], v - ideal[1]) > 10  # the test would see a wrong map
+    # the dot sits where the pinhole model with the same K puts it (dot rounding: 0.5 px)
+    assert np.hypot(xs.mean() - ideal[0], ys.mean() - ideal[1]) < 1.0
+    und(img)
+    assert list(und._maps) == [(640, 480)]  # maps computed once for the frame size
+
+
+def test_undistortion_uses_scaled_intrinsics_and_skips_zero_distortion():
+    cam = CameraIntrinsics(K=K, dist=np.zeros(5), width=640, height=480)
+    img = np.zeros((240, 320, 3), np.uint8)
+    und = Undistorter(cam)
+    assert und(img) is img  # nothing to undistort: no copy, no remap
+    assert und.intrinsics_for(320, 240).K[0, 0] == 250.0
