@@ -2,7 +2,8 @@
 
 Poses are model-to-camera (R, t [m]) in OpenCV camera axes (x right, y down, z forward). Any
 object with attributes ``obj_id``, ``name``, ``R`` (3, 3) and ``t`` (3,) [m] is accepted (the
-runtime's ``Pose`` is one); an optional ``score`` is shown in the label.
+runtime's ``Pose`` is one); an optional ``score`` is shown in the label, and an optional
+``valid=False`` (the runtime's mark for an output that is not a pose) skips it.
 
 Box edges and axes are clipped at a near plane in front of the camera before they are projected:
 a point behind the camera projects to a mirrored, meaningless pixel, and an edge that crosses the
@@ -36,10 +37,12 @@ PALETTE_BGR: tuple[tuple[int, int, int], ...] = (
 
 @runtime_checkable
 class PoseLike(Protocol):
-    """What drawing and logging need from a pose (the runtime's ``Pose`` satisfies it)."""
+    """What drawing and logging need from a pose (the runtime's ``Pose`` satisfies it).
+
+    ``name`` may be missing (the runtime's ``GroundTruthPose``): the object's name is used.
+    """
 
     obj_id: int
-    name: str
     R: np.ndarray  # (3, 3) rotation, model to camera
     t: np.ndarray  # (3,) translation [m]
 
@@ -61,7 +64,7 @@ def find_object(lookup: Mapping[int, ObjectInfo], pose: PoseLike) -> ObjectInfo:
     except KeyError:
         known = ", ".join(str(k) for k in lookup)
         raise ValueError(
-            f"pose of object id {pose.obj_id} ({pose.name!r}) has no ObjectInfo; known ids: {known}"
+            f"pose of object id {pose.obj_id} has no ObjectInfo; known ids: {known}"
         ) from None
 
 
@@ -176,10 +179,24 @@ def _draw_segments(
         )
 
 
-def pose_label(pose: PoseLike) -> str:
+def is_drawable(pose: PoseLike) -> bool:
+    """False for poses the runtime marked invalid (``valid=False``, NaN R and t) or non-finite."""
+    if not getattr(pose, "valid", True):
+        return False
+    return bool(np.all(np.isfinite(np.asarray(pose.R, dtype=np.float64)))
+                and np.all(np.isfinite(np.asarray(pose.t, dtype=np.float64))))
+
+
+def pose_name(pose: PoseLike, obj: ObjectInfo) -> str:
+    """The pose's ``name``, or the object's where the pose has none (ground-truth tuples)."""
+    return getattr(pose, "name", None) or obj.name
+
+
+def pose_label(pose: PoseLike, obj: ObjectInfo) -> str:
     """``name`` or ``name 0.87`` when the pose carries a score."""
     score = getattr(pose, "score", None)
-    return pose.name if score is None else f"{pose.name} {float(score):.2f}"
+    name = pose_name(pose, obj)
+    return name if score is None else f"{name} {float(score):.2f}"
 
 
 def draw_poses(
@@ -198,7 +215,8 @@ def draw_poses(
     Args:
         image_bgr: (H, W, 3) uint8 BGR frame (a (H, W) grey frame is converted to BGR). It is
             taken as undistorted: lines are projected with K only.
-        poses: model-to-camera poses with obj_id, name, R (3, 3), t (3,) [m] (score optional).
+        poses: model-to-camera poses with obj_id, name, R (3, 3), t (3,) [m] (score optional);
+            poses with ``valid=False`` or non-finite R/t are skipped.
         K: (3, 3) camera matrix [px] of the frame.
         objects: the model's objects (ObjectInfo sequence or obj_id -> ObjectInfo mapping).
         colour: BGR box and label colour; None picks a stable colour per object id.
@@ -217,6 +235,8 @@ def draw_poses(
     h, w = img.shape[:2]
     for pose in poses:
         obj = find_object(lookup, pose)
+        if not is_drawable(pose):
+            continue  # an output that is not a pose has nothing to show
         c = colour if colour is not None else palette_colour(obj.obj_id)
         uv, vis = project_segments(*box_segments(obj), pose.R, pose.t, K)
         _draw_segments(img, uv, vis, c, thickness)
@@ -229,7 +249,7 @@ def draw_poses(
             inside = pts[(pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)]
             if len(inside):
                 x, y = float(inside[:, 0].min()), float(inside[:, 1].min())
-                _put_label(img, pose_label(pose), int(x), int(y) - 4, c)
+                _put_label(img, pose_label(pose, obj), int(x), int(y) - 4, c)
     return img
 
 

@@ -42,8 +42,10 @@ from viz.overlay import (
     axis_segments,
     box_segments,
     find_object,
+    is_drawable,
     object_lookup,
     pose_label,
+    pose_name,
     project_segments,
 )
 
@@ -243,7 +245,8 @@ class RerunLogger:
             frame_index: position on the ``frame`` timeline.
             image_bgr: (H, W, 3) uint8 BGR frame, (H, W) grey, or None to log no image.
             K: (3, 3) camera matrix [px] of the frame.
-            poses: this track's model-to-camera poses (obj_id, name, R (3, 3), t (3,) [m]).
+            poses: this track's model-to-camera poses (obj_id, name, R (3, 3), t (3,) [m]);
+                poses with ``valid=False`` or non-finite R/t are not drawn (as if lost).
             objects: the model's objects (ObjectInfo sequence or obj_id -> ObjectInfo).
             timings: stage name -> latency [ms] of this track, e.g. {"preprocess": 1.2}.
             gt_poses: ground-truth poses; logged as track "gt", and each estimate's ADD against
@@ -347,7 +350,7 @@ class RerunLogger:
         lookup: Mapping[int, ObjectInfo],
         draw2d: bool,
     ) -> list[str]:
-        """Log one track's poses; returns the entity name used for each pose."""
+        """Log one track's poses; returns the entity name used for each pose ("" if skipped)."""
         rr = self._rr
         colour = track_colour(track)
         tname = entity_name(track)
@@ -357,7 +360,10 @@ class RerunLogger:
         now2d: set[str] = set()
         for pose in poses:
             obj = find_object(lookup, pose)
-            base = entity_name(pose.name)
+            if not is_drawable(pose):
+                names.append("")  # not a pose: nothing to draw or score; it reads as lost
+                continue
+            base = entity_name(pose_name(pose, obj))
             # Two instances of one object in a frame need two entities.
             seen[base] = seen.get(base, 0) + 1
             name = base if seen[base] == 1 else f"{base}_{seen[base]}"
@@ -369,7 +375,7 @@ class RerunLogger:
             centre = np.asarray(obj.bbox_min, dtype=np.float64) + 0.5 * size
             self.rec.log(path3d, rr.Transform3D(translation=t, mat3x3=R))
             self.rec.log(path3d, rr.Boxes3D(half_sizes=[0.5 * size], centers=[centre],
-                                            colors=[colour], labels=[f"{track}: {pose_label(pose)}"]))
+                                            colors=[colour], labels=[f"{track}: {pose_label(pose, obj)}"]))
             _, ends = axis_segments(obj)
             self.rec.log(f"{path3d}/axes", rr.Arrows3D(vectors=ends, colors=AXIS_COLOURS_RGB))
             now3d.add(path3d)
@@ -378,7 +384,7 @@ class RerunLogger:
                 path2d = f"world/camera/image/{tname}/{name}"
                 strips = [seg for seg, v in zip(uv, vis) if v]
                 self.rec.log(path2d, rr.LineStrips2D(strips, colors=[colour],
-                                                     labels=[f"{track}: {pose_label(pose)}"]))
+                                                     labels=[f"{track}: {pose_label(pose, obj)}"]))
                 now2d.add(path2d)
         for path in self._live3d.get(track, set()) - now3d:
             self.rec.log(path, rr.Clear(recursive=True))
@@ -395,7 +401,9 @@ class RerunLogger:
     ) -> dict[str, float]:
         out: dict[str, float] = {}
         for pose, name in zip(poses, names):
-            cands = [g for g in gt if int(g.obj_id) == int(pose.obj_id)]
+            if not name:
+                continue  # an invalid pose has no error to plot (the runtime reports why)
+            cands = [g for g in gt if int(g.obj_id) == int(pose.obj_id) and is_drawable(g)]
             if not cands:
                 continue  # a detection without ground truth has no error to plot
             t = np.asarray(pose.t, dtype=np.float64).reshape(3)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -10,6 +9,7 @@ import pytest
 
 from runtime.geometry import project_points
 from runtime.metadata import ObjectInfo
+from runtime.postprocess import Pose
 from viz.overlay import BOX_EDGES, draw_poses, project_segments
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -19,13 +19,10 @@ OBJ = ObjectInfo(
 )
 
 
-@dataclass
-class _Pose:  # duck-typed stand-in with exactly the attributes the overlay documents
-    obj_id: int
-    name: str
-    R: np.ndarray
-    t: np.ndarray
-    score: float | None = None
+def _Pose(obj_id: int, name: str, R: np.ndarray, t: np.ndarray, score: float = 1.0) -> Pose:
+    """The runtime's own Pose, as the pipeline hands it to the visualizers."""
+    return Pose(obj_id, name, np.asarray(R, float), np.asarray(t, float), None, (0.0, 0.0, 1.0),
+                score)
 
 
 def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
@@ -78,6 +75,9 @@ def test_behind_camera_is_skipped_and_straddling_is_clipped() -> None:
     img = np.zeros((480, 640, 3), np.uint8)
     behind = _Pose(5, "can", np.eye(3), np.array([0.0, 0.0, -0.5]))
     assert not draw_poses(img, [behind], K, [OBJ]).any()
+    invalid = Pose(5, "can", np.full((3, 3), np.nan), np.full(3, np.nan), None, (0.0, 0.0, 1.0),
+                   valid=False, reason="not a rotation")
+    assert not draw_poses(img, [invalid], K, [OBJ]).any()
 
     # The camera centre inside the box: some corners in front, some behind.
     straddle = _Pose(5, "can", np.eye(3), np.array([0.0, 0.0, 0.01]))

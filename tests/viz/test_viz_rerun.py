@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -13,6 +12,8 @@ pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 from runtime.metadata import ObjectInfo  # noqa: E402
+from runtime.postprocess import Pose  # noqa: E402
+from runtime.sources import GroundTruthPose  # noqa: E402
 from viz.rerun_log import (  # noqa: E402
     RerunLogger,
     RerunModeError,
@@ -28,13 +29,10 @@ OBJECTS = [CAN, DUCK]
 N_FRAMES = 4
 
 
-@dataclass
-class _Pose:  # exactly the attributes the logger documents (duck-typed runtime Pose)
-    obj_id: int
-    name: str
-    R: np.ndarray
-    t: np.ndarray
-    score: float | None = None
+def _Pose(obj_id: int, name: str, R: np.ndarray, t: np.ndarray, score: float = 1.0) -> Pose:
+    """The runtime's own Pose, as the pipeline hands it to the visualizers."""
+    return Pose(obj_id, name, np.asarray(R, float), np.asarray(t, float), None, (0.0, 0.0, 1.0),
+                score)
 
 
 def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
@@ -49,16 +47,19 @@ def _image(i: int) -> np.ndarray:
     return img
 
 
-def _gt(i: int) -> list[_Pose]:
+def _gt(i: int) -> list[GroundTruthPose]:
+    # What a frame source with ground truth yields: no name, the logger takes the object's.
     return [
-        _Pose(5, "can", _rot(0.3, -0.2, 0.1 * i), np.array([0.02 * i, -0.01, 0.5])),
-        _Pose(9, "duck", _rot(0.0, 0.4, 0.0), np.array([-0.1, 0.05, 0.6 + 0.01 * i])),
+        GroundTruthPose(5, _rot(0.3, -0.2, 0.1 * i), np.array([0.02 * i, -0.01, 0.5])),
+        GroundTruthPose(9, _rot(0.0, 0.4, 0.0), np.array([-0.1, 0.05, 0.6 + 0.01 * i])),
     ]
 
 
-def _estimate(i: int, offset: float) -> list[_Pose]:
+def _estimate(i: int, offset: float) -> list[Pose]:
     # Translation-only errors, so the box-corner ADD equals |offset| exactly.
-    return [_Pose(g.obj_id, g.name, g.R, g.t + np.array([offset, 0.0, 0.0]), 0.9) for g in _gt(i)]
+    names = {o.obj_id: o.name for o in OBJECTS}
+    return [_Pose(g.obj_id, names[g.obj_id], g.R, g.t + np.array([offset, 0.0, 0.0]), 0.9)
+            for g in _gt(i)]
 
 
 def _column(store, entity: str, component: str) -> dict[int, object]:
@@ -86,7 +87,11 @@ def recording(tmp_path_factory: pytest.TempPathFactory):
                           track="onnx_fp32")
             poses = _estimate(i, -0.010)
             if i == 2:
-                poses = poses[:1]  # the int8 track loses the duck in frame 2
+                # The int8 track's duck output is not a pose in frame 2 (the runtime marks it
+                # invalid with NaN R, t): it must read as lost, not be drawn or scored.
+                d = poses[1]
+                poses[1] = Pose(d.obj_id, d.name, np.full((3, 3), np.nan), np.full(3, np.nan),
+                                None, (0.0, 0.0, 1.0), valid=False, reason="behind the camera")
             log.log_frame(i, img, K, poses, OBJECTS, timings={"infer": 2.0 + i},
                           gt_poses=_gt(i), track="onnx_int8")
     assert log.closed
