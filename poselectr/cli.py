@@ -24,7 +24,7 @@ COMMANDS: dict[str, str] = {
     "run": "runtime.cli",
     "demo": "runtime.demo_cli",
     "calibrate": "calibration.cli",
-    "bench": "benchmarks_cli",
+    "bench": "poselectr.commands.bench",
 }
 
 

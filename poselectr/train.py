@@ -1,0 +1,309 @@
+"""Training: the paper's recipe (Adam, lr halved each epoch, early stopping on validation ADD),
+bf16 autocast + channels_last on CPU (AMX), atomic checkpoints, exact resume, optional DDP.
+
+Exact resume: the sample order of epoch e is a permutation seeded by (seed, e), and every item's
+augmentation is seeded by (seed, e, index) (see `SeededItems`), so a run resumed from any
+checkpoint - end of epoch or mid-epoch - sees the very batches an uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from poselectr.checkpoint import load_checkpoint, save_checkpoint
+from poselectr.config import Config
+from poselectr.evaluate import predict, score
+from poselectr.losses import pose_loss
+from poselectr.models import build_model
+from runtime.errors import PoselectrError
+
+log = logging.getLogger("poselectr.train")
+
+
+class SeededItems(Dataset):
+    """Wraps a dataset so item i of epoch e is augmented with the seed (seed, e, i).
+
+    The wrapped dataset must expose `get(index, rng: np.random.Generator)`.
+    """
+
+    def __init__(self, dataset, seed: int) -> None:
+        self.dataset = dataset
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int):
+        rng = np.random.default_rng([self.seed, self.epoch, int(i)])
+        return self.dataset.get(int(i), rng)
+
+
+class EpochOrder(Sampler[int]):
+    """A permutation seeded by (seed, epoch), sharded for DDP, resumable from a batch offset."""
+
+    def __init__(self, n: int, seed: int, batch_size: int, rank: int = 0, world: int = 1) -> None:
+        self.n, self.seed, self.batch_size, self.rank, self.world = n, seed, batch_size, rank, world
+        self.epoch = 0
+        self.skip_batches = 0
+
+    def order(self) -> np.ndarray:
+        perm = np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
+        per_rank = len(perm) // self.world
+        return perm[self.rank * per_rank:(self.rank + 1) * per_rank]
+
+    def __iter__(self):
+        return iter(self.order()[self.skip_batches * self.batch_size:].tolist())
+
+    def __len__(self) -> int:
+        return max(len(self.order()) - self.skip_batches * self.batch_size, 0)
+
+
+@dataclass
+class TrainResult:
+    best_metric: float
+    epochs_run: int
+    history: list[dict]
+    checkpoint: Path
+
+
+def _dist_info() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def _init_distributed() -> None:
+    if "RANK" in os.environ and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend=backend)
+
+
+def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
+          resume: bool = False, threads: int | None = None, checkpoint_every: int = 0,
+          time_budget_s: float = 0.0, progress: bool = True) -> TrainResult:
+    """Train `cfg` on `train_set`, validating on `val_set` after each epoch.
+
+    Args:
+        train_set, val_set: datasets with `get(index, rng)` returning item dicts (see
+            poselectr.data.dataset) and `len()`.
+        objects: the objects (runtime.metadata.ObjectInfo) in obj_index order.
+        points: obj_id -> (m, 3) model points [m], for validation ADD(-S).
+        out_dir: where `last.pt`, `best.pt`, `metrics.jsonl` and `curves.png` go.
+        resume: continue from `out_dir/last.pt`.
+        checkpoint_every: also checkpoint every N steps inside an epoch (0: end of epoch only).
+        time_budget_s: stop cleanly (checkpoint written) once this much wall time is spent.
+    """
+    _init_distributed()
+    rank, world = _dist_info()
+    tc = cfg.train
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(tc.seed)
+
+    model = build_model(cfg.model)
+    if tc.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tc.lr_decay)
+    start_epoch, start_step, history = 0, 0, []
+    best, stale = -math.inf, 0
+    last_path = out / "last.pt"
+    if resume:
+        if not last_path.is_file():
+            raise PoselectrError(f"--resume: no checkpoint at {last_path}; start without --resume")
+        ck = load_checkpoint(last_path)
+        if ck["config_obj"].model != cfg.model:
+            raise PoselectrError(f"{last_path} was trained with another model config; "
+                                 "resume with the same preset/variant or a new --out")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        start_epoch, start_step = ck["epoch"], ck["step_in_epoch"]
+        history, best, stale = ck["history"], ck["best_metric"], ck["stale_epochs"]
+        torch.set_rng_state(ck["torch_rng"])
+        if rank == 0:
+            log.info("resumed from %s at epoch %d step %d", last_path, start_epoch, start_step)
+
+    ddp_model = model
+    if world > 1:
+        ddp_model = torch.nn.parallel.DistributedDataParallel(model)
+
+    seeded = SeededItems(train_set, tc.seed)
+    sampler = EpochOrder(len(train_set), tc.seed, tc.batch_size, rank, world)
+    loader = DataLoader(seeded, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
+                        num_workers=tc.num_workers, persistent_workers=False,
+                        prefetch_factor=4 if tc.num_workers else None)
+    steps_per_epoch = len(sampler.order()) // tc.batch_size
+    if tc.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, tc.max_steps_per_epoch)
+    if steps_per_epoch == 0:
+        raise PoselectrError(f"training set of {len(train_set)} crops is smaller than one batch "
+                             f"of {tc.batch_size}; lower --batch-size or add data")
+    t_start = time.perf_counter()
+
+    def snapshot(epoch: int, step: int) -> dict:
+        return {
+            "config": cfg.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(), "epoch": epoch, "step_in_epoch": step,
+            "history": history, "best_metric": best, "stale_epochs": stale,
+            "torch_rng": torch.get_rng_state(), "objects": [o.__dict__ for o in objects],
+        }
+
+    epoch = start_epoch
+    stopped_early = False
+    for epoch in range(start_epoch, tc.epochs):
+        seeded.epoch = sampler.epoch = epoch
+        sampler.skip_batches = start_step if epoch == start_epoch else 0
+        model.train()
+        sums = {"loss": 0.0, "loss_rot": 0.0, "loss_trans": 0.0}
+        seen, t_epoch = 0, time.perf_counter()
+        step = sampler.skip_batches
+        bar = _progress(progress and rank == 0, total=steps_per_epoch, initial=step,
+                        desc=f"epoch {epoch + 1}/{tc.epochs}")
+        for batch in loader:
+            if step >= steps_per_epoch:
+                break
+            images = batch["image"]
+            if tc.channels_last:
+                images = images.contiguous(memory_format=torch.channels_last)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
+                pred = ddp_model(images, batch["obj_index"])
+            loss, parts = pose_loss(pred.float(), batch["target"].float(),
+                                    tc.loss.eta_rotation, tc.loss.eta_translation)
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"loss became {loss.item()} at epoch {epoch + 1} step {step}; "
+                                   "lower --lr")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            seen += len(images)
+            sums["loss"] += loss.item() * len(images)
+            for k, v in parts.items():
+                sums[k] += v.item() * len(images)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{sums['loss'] / seen:.4f}")
+            over_budget = time_budget_s and time.perf_counter() - t_start > time_budget_s
+            if rank == 0 and ((checkpoint_every and step % checkpoint_every == 0) or over_budget):
+                save_checkpoint(last_path, snapshot(epoch, step))
+            if over_budget:
+                if bar is not None:
+                    bar.close()
+                log.info("time budget of %.0f s reached at epoch %d step %d; checkpoint saved",
+                         time_budget_s, epoch + 1, step)
+                return TrainResult(best, epoch, history, last_path)
+        if bar is not None:
+            bar.close()
+        sched.step()
+        train_time = time.perf_counter() - t_epoch
+        val = validate(model, val_set, objects, points, cfg) if rank == 0 else {}
+        entry = {
+            "epoch": epoch + 1, "lr": opt.param_groups[0]["lr"] / tc.lr_decay,
+            **{k: v / max(seen, 1) for k, v in sums.items()},
+            "crops_per_s": seen * world / max(train_time, 1e-9), "train_time_s": train_time,
+            "val_add_or_adds": val.get("add_or_adds", float("nan")),
+            "val_rot_err_deg": val.get("rot_err_deg_median", float("nan")),
+            "val_trans_err_mm": val.get("trans_err_mm_median", float("nan")),
+        }
+        history.append(entry)
+        improved = entry["val_add_or_adds"] > best
+        if improved:
+            best, stale = entry["val_add_or_adds"], 0
+        else:
+            stale += 1
+        if rank == 0:
+            save_checkpoint(last_path, snapshot(epoch + 1, 0))
+            if improved:
+                save_checkpoint(out / "best.pt", snapshot(epoch + 1, 0))
+            with (out / "metrics.jsonl").open("a") as f:
+                f.write(json.dumps(entry) + "\n")
+            plot_curves(history, out / "curves.png")
+            log.info("epoch %d: loss %.4f, val ADD(-S) %.1f%%, %.0f crops/s", epoch + 1,
+                     entry["loss"], entry["val_add_or_adds"], entry["crops_per_s"])
+        if tc.early_stop_patience and stale >= tc.early_stop_patience:
+            stopped_early = True
+            break
+    if world > 1:
+        torch.distributed.barrier()
+    if rank == 0 and stopped_early:
+        log.info("early stop: validation ADD(-S) did not improve for %d epochs", stale)
+    return TrainResult(best, len(history), history, out / "best.pt")
+
+
+def validate(model, dataset, objects, points, cfg: Config, batch_size: int = 64) -> dict:
+    """Mean validation metrics (fp32, eval mode) over `dataset`."""
+    summary = score(predict(torch_predictor(model), iterate(dataset, batch_size),
+                            cfg.model.translation), objects, points)
+    model.train()
+    return summary["mean"]
+
+
+def torch_predictor(model):
+    """The PyTorch model as a backend-agnostic predictor (numpy in, numpy out, fp32)."""
+    model.eval()
+
+    def run(images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return model(torch.from_numpy(images), torch.from_numpy(obj_index)).float().numpy()
+
+    return run
+
+
+def iterate(dataset, batch_size: int = 64, limit: int = 0):
+    """Deterministic batches (no augmentation randomness) of numpy arrays."""
+    n = len(dataset) if not limit else min(limit, len(dataset))
+    rng = np.random.default_rng(0)
+    for start in range(0, n, batch_size):
+        items = [dataset.get(i, rng) for i in range(start, min(start + batch_size, n))]
+        yield {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
+
+
+def plot_curves(history: list[dict], path: Path) -> None:
+    """PNG of training loss and validation ADD(-S) per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4), dpi=100)
+    a.plot(ep, [h["loss"] for h in history], "o-", label="total")
+    a.plot(ep, [h["loss_rot"] for h in history], ".--", label="rotation")
+    a.plot(ep, [h["loss_trans"] for h in history], ".--", label="translation")
+    a.set_yscale("log")
+    a.set_xlabel("epoch")
+    a.set_title("training loss")
+    a.legend(fontsize=8)
+    b.plot(ep, [h["val_add_or_adds"] for h in history], "o-", color="C3")
+    b.set_ylim(0, 100)
+    b.set_xlabel("epoch")
+    b.set_title("validation ADD(-S) 0.1d [%]")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def _progress(enabled: bool, **kw):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(dynamic_ncols=True, mininterval=2.0, **kw)
