@@ -34,6 +34,10 @@ class IntrinsicsError(PoselectrError, ValueError):
     """A camera intrinsics file or value is missing, malformed or does not fit the frames."""
 
 
+class ImageSizeUnknownError(IntrinsicsError):
+    """The file does not record the image size K belongs to, and none was passed."""
+
+
 @dataclass(frozen=True, eq=False)
 class CameraIntrinsics:
     """A pinhole camera with OpenCV lens distortion.
@@ -431,7 +435,7 @@ def load_bop(
         w, h = doc.get("width"), doc.get("height")
         if w is None or h is None:
             if image_size is None:
-                raise IntrinsicsError(f"{path}: no width/height; pass the image size")
+                raise ImageSizeUnknownError(f"{path}: no width/height; pass the image size")
             w, h = image_size
         return _bop_intrinsics(path, K, w, h)
     entries = {k: v for k, v in doc.items() if isinstance(v, dict) and "cam_K" in v}
@@ -453,7 +457,7 @@ def load_bop(
             )
         entry = next(iter(entries.values()))
     if image_size is None:
-        raise IntrinsicsError(
+        raise ImageSizeUnknownError(
             f"{path}: scene_camera.json does not record the image size; pass it (BOP's camera.json "
             "lists width and height)"
         )

@@ -196,9 +196,13 @@ class PoseSession:
         shape = inputs[INPUT_IMAGE].shape
         S = self.metadata.input_size
         if len(shape) != 4:
-            raise ModelLoadError(f"{self.path}: input '{INPUT_IMAGE}' has shape {shape}, expected (B, 3, S, S)")
+            raise ModelLoadError(
+                f"{self.path}: input '{INPUT_IMAGE}' has shape {shape}, expected (B, 3, S, S)"
+            )
         if isinstance(shape[1], int) and shape[1] != 3:
-            raise ModelLoadError(f"{self.path}: input '{INPUT_IMAGE}' has {shape[1]} channels, expected 3")
+            raise ModelLoadError(
+                f"{self.path}: input '{INPUT_IMAGE}' has {shape[1]} channels, expected 3"
+            )
         for d in shape[2:]:
             # dynamic spatial axes (a name or None) accept any size, so only fixed ones can disagree
             if isinstance(d, int) and d != S:
@@ -209,7 +213,9 @@ class PoseSession:
                 )
         out_shape = outputs[OUTPUT_POSE].shape
         if len(out_shape) != 2 or (isinstance(out_shape[1], int) and out_shape[1] != 12):
-            raise ModelLoadError(f"{self.path}: output '{OUTPUT_POSE}' has shape {out_shape}, expected (B, 12)")
+            raise ModelLoadError(
+                f"{self.path}: output '{OUTPUT_POSE}' has shape {out_shape}, expected (B, 12)"
+            )
         batch = shape[0]
         return batch if isinstance(batch, int) and batch > 0 else None
 
@@ -283,7 +289,8 @@ class PoseSession:
 def _metadata_problems(meta: ModelMetadata) -> list[str]:
     """What in otherwise well-formed metadata would make preprocessing or decoding wrong."""
     problems = []
-    if isinstance(meta.input_size, bool) or not isinstance(meta.input_size, int) or meta.input_size <= 0:
+    size = meta.input_size
+    if isinstance(size, bool) or not isinstance(size, int) or size <= 0:
         problems.append(f"input_size must be a positive integer, got {meta.input_size!r}")
     if meta.translation not in TRANSLATION_MODES:
         problems.append(f"translation mode {meta.translation!r} is not one of {TRANSLATION_MODES}")

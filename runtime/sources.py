@@ -357,7 +357,9 @@ class CaptureSource(FrameSource):
             self._reader = None
             if not self.live or self.reconnections >= self.reconnects:
                 tries = f" after {self.reconnections} reconnect(s)" if self.live else ""
-                raise SourceError(f"{self.name} {problem} after frame {last_index}{tries}; ending the stream")
+                raise SourceError(
+                    f"{self.name} {problem} after frame {last_index}{tries}; ending the stream"
+                )
             self.reconnections += 1
             log.warning(
                 "%s %s; reconnecting (%d/%d)", self.name, problem, self.reconnections, self.reconnects
@@ -365,7 +367,10 @@ class CaptureSource(FrameSource):
             try:
                 self._open()
             except SourceError as e:
-                raise SourceError(f"{e} (reconnect {self.reconnections}/{self.reconnects}, after frame {last_index})") from None
+                raise SourceError(
+                    f"{e} (reconnect {self.reconnections}/{self.reconnects}, after frame "
+                    f"{last_index})"
+                ) from None
 
     @property
     def dropped(self) -> int:
@@ -473,7 +478,9 @@ def open_source(
         elif scheme in STREAM_SCHEMES:
             return open_stream(spec, **live)
         else:
-            raise SourceError(f"unsupported stream scheme {scheme}:// (supported: {', '.join(STREAM_SCHEMES)})")
+            raise SourceError(
+                f"unsupported stream scheme {scheme}:// (supported: {', '.join(STREAM_SCHEMES)})"
+            )
     path = Path(spec)
     if path.is_dir():
         return ImageFolderSource(path)
