@@ -11,6 +11,7 @@ import contextlib
 import importlib
 import json
 import sys
+import time
 from typing import Any
 
 HELP = "run an exported .onnx model on a camera, video, image folder or stream"
@@ -161,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
         providers=[p.strip() for p in args.providers.split(",") if p.strip()],
         optimization=args.optimization,
     )
+    session.warmup()  # so the first frame's timings measure the model, not its first run
     meta = session.metadata
     if args.boxes:
         schedule: BoxSchedule | None = BoxSchedule.load(args.boxes)
@@ -212,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
         if args.show:
             stack.callback(_close_windows)
         # the summary also after an error or Ctrl-C: the frames so far were measured
-        stack.callback(lambda: pipeline and print(pipeline.stats.summary(), file=sys.stderr))
+        started = time.perf_counter()
+        stack.callback(lambda: pipeline and _summary(pipeline.stats, time.perf_counter() - started))
 
         for frame in source:
             if pipeline is None:
@@ -262,6 +265,12 @@ def run(args: argparse.Namespace) -> int:
         if pipeline is None:
             raise PoselectrError(f"source {args.source} gave no frames")
     return 0
+
+
+def _summary(stats, elapsed_s: float) -> None:
+    # wall-clock rate too: it includes printing, JSON, drawing and logging, which stages do not
+    wall = f"; {stats.frames / elapsed_s:.1f} FPS wall clock" if elapsed_s > 0 else ""
+    print(f"{stats.summary()}{wall}", file=sys.stderr)
 
 
 def _gt_poses(frame, meta) -> list:

@@ -111,6 +111,7 @@ class PosePipeline:
         self.last_timings = StageTimings()
         self.last_image: np.ndarray | None = None
         self.last_K: np.ndarray | None = None
+        self._K: dict[tuple[int, int], np.ndarray] = {}  # scaled camera matrix per frame size
 
     def detections(
         self, boxes: Sequence[Detection | tuple] | None
@@ -139,7 +140,9 @@ class PosePipeline:
     def camera_matrix(self, width: int, height: int, frame_K: np.ndarray | None) -> np.ndarray:
         """(3, 3) camera matrix [px] for a frame of this size."""
         if self.intrinsics is not None:
-            return self.intrinsics.scaled_to(width, height).K
+            if (width, height) not in self._K:
+                self._K[(width, height)] = self.intrinsics.scaled_to(width, height).K
+            return self._K[(width, height)]
         if frame_K is not None:
             return np.asarray(frame_K, dtype=np.float64)
         raise PoselectrError("no camera intrinsics: pass a calibration file (--intrinsics)")

@@ -114,7 +114,8 @@ def decode_outputs(
         elif degenerate[i]:
             reason = "model output rotation is all zeros"
         elif not (np.all(np.isfinite(t[i])) and t[i, 2] > 0):
-            reason = f"decoded translation {t[i].tolist()} m is not in front of the camera"
+            xyz = ", ".join(f"{v:.4g}" for v in t[i])
+            reason = f"decoded translation ({xyz}) m is not in front of the camera"
         valid = not reason
         poses.append(
             Pose(

@@ -57,7 +57,9 @@ class PoseSession:
     Session options aim at low latency for one frame at a time on a small CPU: the graph runs
     sequentially on `threads` intra-op threads. Spinning (idle threads busy-waiting for the next
     job) is off by default: on a 2-core device it would take the cores from the capture thread
-    and the preprocessing between inferences, which costs more than the wake-up it saves.
+    and the preprocessing between inferences, which costs more than the wake-up it saves
+    (measured on this workplace's 2-core machine, a 128x128 conv net at batch 1 with three
+    640x480 blurs between runs: loop median 2.3-3.0 ms without spinning, 3.3-8.1 ms with).
 
     Attributes:
         path: the model file.
@@ -267,6 +269,14 @@ class PoseSession:
                 idx = np.concatenate([idx, idx[pad]])
             out.append(self._run(img, idx)[:k])
         return np.concatenate(out)
+
+    def warmup(self, runs: int = 2) -> None:
+        """Run the model on zeros so that the first real frame's latency is not the arena's
+        first allocation and the kernels' first dispatch."""
+        b = self.batch_size or 1
+        x = np.zeros((b, 3, self.input_size, self.input_size), np.float32)
+        for _ in range(runs):
+            self._run(x, np.zeros(b, np.int64))
 
     def _run(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
         (pose,) = self._session.run([OUTPUT_POSE], {INPUT_IMAGE: images, INPUT_OBJECT: obj_index})

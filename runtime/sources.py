@@ -106,7 +106,8 @@ class ImageFolderSource(FrameSource):
     """Images of a folder in natural name order (or an explicit list of files).
 
     Files that are not images by suffix are skipped and counted; images that fail to decode are
-    skipped with a warning, so one bad file does not end a long run.
+    skipped with a warning, so one bad file does not end a long run. A frame's index is its
+    position in `files`, so skipped files leave gaps and boxes files stay aligned with names.
 
     Attributes:
         files: the image files, in order.

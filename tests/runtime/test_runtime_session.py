@@ -26,6 +26,7 @@ def test_loads_metadata_and_infers_rows(model_factory, helpers, table):
     assert out.dtype == np.float32 and out.shape == (4, 12)
     np.testing.assert_array_equal(out, table[[2, 0, 1, 2]])
     assert s.infer(np.zeros((0, 3, 32, 32), np.float32), np.zeros(0, np.int64)).shape == (0, 12)
+    s.warmup()
 
 
 def test_session_options_for_low_latency(model_factory, table):

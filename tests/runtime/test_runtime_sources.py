@@ -39,6 +39,7 @@ def test_image_folder_skips_junk_and_corrupt(tmp_path, caplog):
     assert src.skipped_other == 1
     assert [f.path.rsplit("/", 1)[1] for f in frames] == ["frame_1.png", "frame_2.png", "frame_10.png"]
     assert [int(f.image[5, 5, 0]) for f in frames] == [20, 40, 200]
+    assert [f.index for f in frames] == [0, 1, 4]  # positions in name order, gaps for skips
     assert all(f.image.shape == (24, 32, 3) and f.image.dtype == np.uint8 for f in frames)
     assert sorted(p.rsplit("/", 1)[1] for p in src.skipped_corrupt) == ["frame_5.png", "frame_6.png"]
     messages = caplog.text
@@ -88,6 +89,14 @@ def test_nonexistent_camera_index():
     t0 = time.monotonic()
     with pytest.raises(SourceError, match="camera 97 could not be opened"):
         open_source("97", open_timeout=5.0)
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_unreachable_stream_fails_fast_without_leaking_the_password():
+    t0 = time.monotonic()
+    with pytest.raises(SourceError, match=r"stream rtsp://\*\*\*@127.0.0.1:1/cam could not be opened") as e:
+        open_source("rtsp://admin:hunter2@127.0.0.1:1/cam", open_timeout=5.0)
+    assert "hunter2" not in str(e.value)
     assert time.monotonic() - t0 < 5.0
 
 
