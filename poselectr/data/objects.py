@@ -190,9 +190,12 @@ def _paint_cone(p: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def _paint_capsule(p: np.ndarray, n: np.ndarray) -> np.ndarray:
-    # Octant colouring + a spiral stripe breaks the capsule's rotational symmetry.
+    # Four quadrant colours below, a red top and a black spiral: a half turn about any axis or a
+    # quarter turn about z changes what is seen.
     x, y, z = p.T
-    rgb = np.where(((x > 0) ^ (z > 0))[:, None], _hex("#2b9348"), _hex("#eeeeee"))
+    quad = np.array([_hex("#2b9348"), _hex("#eeeeee"), _hex("#1b4332"), _hex("#ffd166")])
+    rgb = quad[(x > 0).astype(int) + 2 * (y > 0).astype(int)]
+    rgb[z > 0.015] = _hex("#d62828")
     ang = np.arctan2(y, x)
     spiral = np.abs(np.sin(ang + z * 2 * np.pi / 0.05)) > 0.92
     rgb[spiral & (y > 0)] = _hex("#000000")
@@ -243,11 +246,15 @@ def _paint_pyramid(p: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def _paint_dumbbell(p: np.ndarray, n: np.ndarray) -> np.ndarray:
-    # Different end colours and a marking on one side of the bar.
+    # The shape turns freely about its long (x) axis, so each end and the bar carry a mark on a
+    # different side: red end with a white cap toward +z, blue end with a white band toward +y,
+    # a yellow strip on top of the bar; the two ends differ, so a half turn shows too.
     x, y, z = p.T
     rgb = np.tile(_hex("#8d99ae"), (len(p), 1))
     rgb[x > 0.05] = _hex("#d00000")
     rgb[x < -0.05] = _hex("#3f37c9")
+    rgb[(x > 0.05) & (z > 0.012)] = _hex("#f8f9fa")
+    rgb[(x < -0.05) & (y > 0.012)] = _hex("#f8f9fa")
     rgb[(np.abs(x) < 0.03) & (z > 0.005)] = _hex("#ffd60a")
     return _finish(rgb)
 
