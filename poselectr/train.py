@@ -2,8 +2,9 @@
 bf16 autocast + channels_last on CPU (AMX), atomic checkpoints, exact resume, optional DDP.
 
 Exact resume: the sample order of epoch e is a permutation seeded by (seed, e), and every item's
-augmentation is seeded by (seed, e, index) (see `SeededItems`), so a run resumed from any
-checkpoint - end of epoch or mid-epoch - sees the very batches an uninterrupted run would.
+jitter and augmentation is seeded by (seed, e, index) (the dataset's `seed` + `set_epoch`), so a
+run resumed from any checkpoint - end of epoch or mid-epoch - sees the very batches an
+uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader, Sampler
 
 from poselectr.checkpoint import load_checkpoint, save_checkpoint
 from poselectr.config import Config
@@ -28,25 +29,6 @@ from poselectr.models import build_model
 from runtime.errors import PoselectrError
 
 log = logging.getLogger("poselectr.train")
-
-
-class SeededItems(Dataset):
-    """Wraps a dataset so item i of epoch e is augmented with the seed (seed, e, i).
-
-    The wrapped dataset must expose `get(index, rng: np.random.Generator)`.
-    """
-
-    def __init__(self, dataset, seed: int) -> None:
-        self.dataset = dataset
-        self.seed = seed
-        self.epoch = 0
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, i: int):
-        rng = np.random.default_rng([self.seed, self.epoch, int(i)])
-        return self.dataset.get(int(i), rng)
 
 
 class EpochOrder(Sampler[int]):
@@ -91,18 +73,21 @@ def _init_distributed() -> None:
 
 def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
           resume: bool = False, threads: int | None = None, checkpoint_every: int = 0,
-          time_budget_s: float = 0.0, progress: bool = True) -> TrainResult:
+          time_budget_s: float = 0.0, progress: bool = True,
+          backbone_weights: str | Path | None = None) -> TrainResult:
     """Train `cfg` on `train_set`, validating on `val_set` after each epoch.
 
     Args:
-        train_set, val_set: datasets with `get(index, rng)` returning item dicts (see
-            poselectr.data.dataset) and `len()`.
+        train_set: a `PoseCropDataset(train=True, seed=cfg.train.seed)` (or anything with
+            `set_epoch` and item dicts of the same keys).
+        val_set: a `PoseCropDataset(train=False)`.
         objects: the objects (runtime.metadata.ObjectInfo) in obj_index order.
         points: obj_id -> (m, 3) model points [m], for validation ADD(-S).
         out_dir: where `last.pt`, `best.pt`, `metrics.jsonl` and `curves.png` go.
         resume: continue from `out_dir/last.pt`.
         checkpoint_every: also checkpoint every N steps inside an epoch (0: end of epoch only).
         time_budget_s: stop cleanly (checkpoint written) once this much wall time is spent.
+        backbone_weights: torchvision ImageNet weights to start the backbone from.
     """
     _init_distributed()
     rank, world = _dist_info()
@@ -114,11 +99,17 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     torch.manual_seed(tc.seed)
 
     model = build_model(cfg.model)
+    if backbone_weights and not resume:
+        from poselectr.models.resnet import load_torchvision_weights
+
+        load_torchvision_weights(model.backbone, backbone_weights)
     if tc.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    # fused: one kernel for all parameters; the per-tensor loop cost ~10% of a CPU step.
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tc.lr_decay)
     start_epoch, start_step, history = 0, 0, []
+    resumed_sums: dict | None = None
     best, stale = -math.inf, 0
     last_path = out / "last.pt"
     if resume:
@@ -133,6 +124,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         sched.load_state_dict(ck["scheduler"])
         start_epoch, start_step = ck["epoch"], ck["step_in_epoch"]
         history, best, stale = ck["history"], ck["best_metric"], ck["stale_epochs"]
+        resumed_sums = ck.get("epoch_sums") if start_step else None
         torch.set_rng_state(ck["torch_rng"])
         if rank == 0:
             log.info("resumed from %s at epoch %d step %d", last_path, start_epoch, start_step)
@@ -141,10 +133,13 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model)
 
-    seeded = SeededItems(train_set, tc.seed)
+    from poselectr.data.dataset import worker_init_fn
+
     sampler = EpochOrder(len(train_set), tc.seed, tc.batch_size, rank, world)
-    loader = DataLoader(seeded, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
+    # Workers are re-created each epoch (not persistent) so they pick up set_epoch.
+    loader = DataLoader(train_set, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
                         num_workers=tc.num_workers, persistent_workers=False,
+                        worker_init_fn=worker_init_fn,
                         prefetch_factor=4 if tc.num_workers else None)
     steps_per_epoch = len(sampler.order()) // tc.batch_size
     if tc.max_steps_per_epoch:
@@ -154,8 +149,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
                              f"of {tc.batch_size}; lower --batch-size or add data")
     t_start = time.perf_counter()
 
-    def snapshot(epoch: int, step: int) -> dict:
+    def snapshot(epoch: int, step: int, sums: dict | None = None) -> dict:
         return {
+            "epoch_sums": sums or {},
             "config": cfg.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
             "scheduler": sched.state_dict(), "epoch": epoch, "step_in_epoch": step,
             "history": history, "best_metric": best, "stale_epochs": stale,
@@ -165,11 +161,14 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     epoch = start_epoch
     stopped_early = False
     for epoch in range(start_epoch, tc.epochs):
-        seeded.epoch = sampler.epoch = epoch
+        sampler.epoch = epoch
+        train_set.set_epoch(epoch)
         sampler.skip_batches = start_step if epoch == start_epoch else 0
         model.train()
-        sums = {"loss": 0.0, "loss_rot": 0.0, "loss_trans": 0.0}
-        seen, t_epoch = 0, time.perf_counter()
+        sums = {"loss": 0.0, "loss_rot": 0.0, "loss_trans": 0.0, "seen": 0, "time": 0.0}
+        if epoch == start_epoch and resumed_sums:
+            sums.update(resumed_sums)  # the running means of the interrupted epoch go on
+        seen, t_epoch = int(sums.pop("seen")), time.perf_counter() - sums.pop("time")
         step = sampler.skip_batches
         bar = _progress(progress and rank == 0, total=steps_per_epoch, initial=step,
                         desc=f"epoch {epoch + 1}/{tc.epochs}")
@@ -199,7 +198,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
                 bar.set_postfix(loss=f"{sums['loss'] / seen:.4f}")
             over_budget = time_budget_s and time.perf_counter() - t_start > time_budget_s
             if rank == 0 and ((checkpoint_every and step % checkpoint_every == 0) or over_budget):
-                save_checkpoint(last_path, snapshot(epoch, step))
+                save_checkpoint(last_path, snapshot(epoch, step, {
+                    **sums, "seen": seen, "time": time.perf_counter() - t_epoch}))
             if over_budget:
                 if bar is not None:
                     bar.close()
@@ -264,11 +264,10 @@ def torch_predictor(model):
 
 
 def iterate(dataset, batch_size: int = 64, limit: int = 0):
-    """Deterministic batches (no augmentation randomness) of numpy arrays."""
+    """Batches of numpy arrays over an evaluation dataset, in order."""
     n = len(dataset) if not limit else min(limit, len(dataset))
-    rng = np.random.default_rng(0)
     for start in range(0, n, batch_size):
-        items = [dataset.get(i, rng) for i in range(start, min(start + batch_size, n))]
+        items = [dataset[i] for i in range(start, min(start + batch_size, n))]
         yield {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
 
 

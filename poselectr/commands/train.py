@@ -1,0 +1,111 @@
+"""`poselectr train`: the paper's recipe on a BOP dataset, with checkpoints, resume and DDP."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "train PoseLecTr on a BOP dataset (synthetic or real)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from poselectr.config import PRESETS, VARIANTS
+
+    p.add_argument("--data", required=True, type=Path, help="BOP dataset root")
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--val-split", default="val",
+                   help="validation split; if the root has none, --val-fraction of the training "
+                        "scenes are held out instead")
+    p.add_argument("--val-fraction", type=float, default=0.05)
+    p.add_argument("--val-limit", type=int, default=600, help="validation crops per epoch")
+    p.add_argument("--preset", default="edge", choices=sorted(PRESETS))
+    p.add_argument("--variant", default="full", choices=sorted(VARIANTS))
+    p.add_argument("--out", type=Path, default=Path("runs/edge"))
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--lr-decay", type=float, help="lr multiplier after each epoch (paper: 0.5)")
+    p.add_argument("--patience", type=int, help="early-stopping patience in epochs (0: off)")
+    p.add_argument("--steps-per-epoch", type=int, help="cap the steps of an epoch")
+    p.add_argument("--eta-rotation", type=float)
+    p.add_argument("--eta-translation", type=float)
+    p.add_argument("--translation", choices=["site", "absolute"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--workers", type=int, help="data-loading processes")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--no-bf16", action="store_true", help="train in fp32 (default: bf16 autocast)")
+    p.add_argument("--backbone-weights", type=Path,
+                   help="torchvision ImageNet state dict for the backbone (e.g. resnet18-f37072fd.pth)")
+    p.add_argument("--checkpoint-every", type=int, default=200,
+                   help="also checkpoint every N steps inside an epoch (0: end of epoch only)")
+    p.add_argument("--time-budget", type=float, default=0.0,
+                   help="stop cleanly after this many minutes (checkpoint written; resume later)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def build_config(args: argparse.Namespace, num_objects: int):
+    from dataclasses import replace
+
+    from poselectr.config import make_config
+
+    overrides = {"num_objects": num_objects}
+    if args.translation:
+        overrides["translation"] = args.translation
+    cfg = make_config(args.preset, args.variant, **overrides)
+    t = cfg.train
+    loss = t.loss
+    if args.eta_rotation is not None:
+        loss = replace(loss, eta_rotation=args.eta_rotation)
+    if args.eta_translation is not None:
+        loss = replace(loss, eta_translation=args.eta_translation)
+    fields = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
+              "lr_decay": args.lr_decay, "early_stop_patience": args.patience,
+              "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,
+              "num_workers": args.workers}
+    t = replace(t, loss=loss, bf16=not args.no_bf16,
+                **{k: v for k, v in fields.items() if v is not None})
+    return replace(cfg, train=t)
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+
+    import numpy as np
+
+    from poselectr.commands.common import model_points, runtime_objects
+    from poselectr.data.bop import BopReader
+    from poselectr.data.dataset import PoseCropDataset
+    from poselectr.train import train
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    reader = BopReader(args.data)
+    obj_ids = reader.obj_ids
+    cfg = build_config(args, len(obj_ids))
+    m = cfg.model
+    scenes = reader.scene_ids(args.train_split)
+    if (args.data / args.val_split).is_dir():
+        train_scenes, val_root_split, val_scenes = scenes, args.val_split, None
+    else:
+        n_val = max(1, int(round(len(scenes) * args.val_fraction))) if len(scenes) > 1 else 0
+        train_scenes = scenes[:len(scenes) - n_val] if n_val else scenes
+        val_root_split, val_scenes = args.train_split, (scenes[len(scenes) - n_val:] or scenes)
+    train_set = PoseCropDataset(reader, args.train_split, input_size=m.input_size, train=True,
+                                translation=m.translation, object_list=obj_ids,
+                                scene_ids=train_scenes, seed=cfg.train.seed)
+    val_set = PoseCropDataset(reader, val_root_split, input_size=m.input_size, train=False,
+                              translation=m.translation, object_list=obj_ids, scene_ids=val_scenes)
+    if args.val_limit and len(val_set) > args.val_limit:
+        keep = np.sort(np.random.default_rng(0).choice(len(val_set), args.val_limit, replace=False))
+        val_set.instances = [val_set.instances[i] for i in keep]
+        val_set.det_boxes = [val_set.det_boxes[i] for i in keep]
+    objects = runtime_objects(reader, obj_ids)
+    print(f"training {cfg.preset}/{cfg.variant} on {len(train_set)} crops of {len(obj_ids)} objects "
+          f"({len(train_scenes)} scenes); validating on {len(val_set)} crops")
+    result = train(cfg, train_set, val_set, objects, model_points(reader, obj_ids), args.out,
+                   resume=args.resume, threads=args.threads or None,
+                   checkpoint_every=args.checkpoint_every, time_budget_s=args.time_budget * 60.0,
+                   progress=not args.no_progress, backbone_weights=args.backbone_weights)
+    print(f"best validation ADD(-S) 0.1d: {result.best_metric:.1f}% after {result.epochs_run} "
+          f"epochs; checkpoints in {args.out}")
+    return 0

@@ -1,0 +1,81 @@
+"""Training runs, checkpoints atomically, resumes exactly, and runs under torchrun (2 procs)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from poselectr.checkpoint import load_checkpoint, model_from_checkpoint
+from poselectr.cli import main
+from runtime.errors import PoselectrError
+
+TRAIN = ["train", "--epochs", "2", "--batch-size", "4", "--steps-per-epoch", "3", "--workers", "0",
+         "--threads", "1", "--no-progress", "--val-limit", "8", "--checkpoint-every", "1",
+         "--patience", "0"]
+
+
+def _history(out: Path) -> list[dict]:
+    return load_checkpoint(out / "last.pt")["history"]
+
+
+def _losses(h):
+    return [(e["epoch"], round(e["loss"], 6), round(e["val_rot_err_deg"], 4)) for e in h]
+
+
+def test_train_writes_checkpoints_log_and_curves(small_bop, tmp_path):
+    out = tmp_path / "run"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out)]) == 0
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+    assert (out / "curves.png").stat().st_size > 1000
+    model, cfg, ckpt = model_from_checkpoint(out / "best.pt")
+    assert cfg.model.num_objects == 3 and [o["obj_id"] for o in ckpt["objects"]] == [1, 2, 3]
+    assert not list(out.glob(".*.tmp"))  # no temporary files left behind
+
+
+def test_resume_mid_epoch_matches_uninterrupted_run(small_bop, tmp_path):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(full)]) == 0
+    # A time budget of ~0 stops right after the first step, as a kill after a checkpoint would.
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--time-budget", "1e-9"]) == 0
+    ck = load_checkpoint(cut / "last.pt")
+    assert (ck["epoch"], ck["step_in_epoch"]) == (0, 1)
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--resume"]) == 0
+    assert _losses(_history(cut)) == _losses(_history(full))
+    a = load_checkpoint(full / "last.pt")["model"]
+    b = load_checkpoint(cut / "last.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_without_checkpoint_and_bad_checkpoint_are_clear(small_bop, tmp_path, capsys):
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(tmp_path / "x"), "--resume"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 100)
+    with pytest.raises(PoselectrError, match="not a readable poselectr checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"format": "poselectr-checkpoint-1", "config": {"preset": "edge"}}, bad)
+    with pytest.raises(PoselectrError, match="unreadable config"):
+        load_checkpoint(bad)
+
+
+def test_checkpoint_of_other_preset_is_refused(small_bop, tmp_path):
+    out = tmp_path / "run"
+    main([*TRAIN, "--data", str(small_bop), "--out", str(out), "--epochs", "1"])
+    with pytest.raises(PoselectrError, match="'edge' checkpoint but preset 'paper'"):
+        load_checkpoint(out / "last.pt", expect_preset="paper")
+
+
+def test_torchrun_two_cpu_processes(small_bop, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+           "-m", "poselectr.cli", *TRAIN, "--epochs", "1", "--data", str(small_bop), "--out", str(out)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    h = _history(out)
+    assert len(h) == 1 and h[0]["epoch"] == 1
