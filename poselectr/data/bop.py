@@ -271,18 +271,19 @@ class BopReader:
         self.last_skipped = skipped
         return out
 
-    def _targets(self, targets: str | Path | bool | None) -> dict[tuple[int, int, int], int] | None:
+    def _targets(self, targets: str | Path | bool | None) -> dict[tuple[int, int], dict[int, int]] | None:
+        """(scene_id, im_id) -> {obj_id: instance count} from a BOP targets file."""
         if targets is None or targets is False:
             return None
         path = self.root / "test_targets_bop19.json" if targets is True else Path(targets)
         if not path.is_absolute() and not path.exists():
             path = self.root / path
         raw = load_json(path, "BOP targets: scene_id, im_id, obj_id, inst_count")
-        counts: dict[tuple[int, int, int], int] = {}
+        counts: dict[tuple[int, int], dict[int, int]] = {}
         try:
             for t in raw:
-                key = (int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"]))
-                counts[key] = counts.get(key, 0) + int(t["inst_count"])
+                per_obj = counts.setdefault((int(t["scene_id"]), int(t["im_id"])), {})
+                per_obj[int(t["obj_id"])] = per_obj.get(int(t["obj_id"]), 0) + int(t["inst_count"])
         except (KeyError, TypeError, ValueError) as e:
             raise PoselectrError(f"{path}: each target needs scene_id, im_id, obj_id, inst_count ({e})") from e
         return counts
@@ -293,7 +294,7 @@ class BopReader:
         scene_id: int,
         min_visib: float,
         wanted_objs: set[int] | None,
-        target_counts: dict[tuple[int, int, int], int] | None,
+        target_counts: dict[tuple[int, int], dict[int, int]] | None,
         skipped: dict[str, int],
     ) -> tuple[int, list[Instance]]:
         sdir = self.split_path(split) / f"{scene_id:06d}"
@@ -335,7 +336,7 @@ class BopReader:
             budget: dict[int, int] | None = None
             order = range(len(gts))
             if target_counts is not None:
-                budget = {o: c for (s, i, o), c in target_counts.items() if s == scene_id and i == im_id}
+                budget = dict(target_counts.get((scene_id, im_id), {}))
                 order = sorted(order, key=lambda k: -float(infos[k].get("visib_fract", 0.0)))
             for gt_index in order:
                 gt, info = gts[gt_index], infos[gt_index]

@@ -25,6 +25,7 @@ and only the crop is warped and augmented, which keeps one worker well above 100
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -36,8 +37,17 @@ from poselectr.data.bop import BopReader, Detection, Instance, box_iou, load_det
 from runtime.errors import PoselectrError
 from runtime.geometry import TRANSLATION_MODES, crop_matrix, encode_translation, square_box
 
+_log = logging.getLogger(__name__)
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+MAX_SUBSTITUTES = 16  # damaged images in a row tolerated in training before giving up
+
+
+class _Undecodable(Exception):
+    def __init__(self, path: str) -> None:
+        super().__init__(path)
+        self.path = path
 
 
 class PoseCropDataset(torch.utils.data.Dataset):
@@ -110,6 +120,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         self.augment = augment or None
         self.seed = seed
         self.epoch = 0
+        self.bad_images: set[str] = set()  # damaged files met so far (in this process)
         self.obj_ids = sorted(object_list) if object_list is not None else self.reader.obj_ids
         self._index = {o: i for i, o in enumerate(self.obj_ids)}
         missing = [o for o in (obj_ids or []) if o not in self._index]
@@ -133,8 +144,6 @@ class PoseCropDataset(torch.utils.data.Dataset):
     def _match_detections(
         self, instances: list[Instance], dets: dict[tuple[int, int], list[Detection]]
     ) -> tuple[list[Instance], list[Detection | None]]:
-        import logging
-
         kept, boxes = [], []
         used: set[tuple[int, int, int]] = set()
         for inst in instances:
@@ -152,7 +161,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
             kept.append(inst)
             boxes.append(best)
         if self.skipped.get("no detection"):
-            logging.getLogger(__name__).warning(
+            _log.warning(
                 "%s: %d of %d instances have no detection of their object and are skipped",
                 self.split, self.skipped["no detection"], len(instances),
             )
@@ -187,11 +196,32 @@ class PoseCropDataset(torch.utils.data.Dataset):
         return np.random.default_rng((int(self.seed), self.epoch, int(i)))
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not self.train:
+            return self._item(i)
+        # In training a damaged image must not end the run hours in: warn, count, and serve the
+        # next item instead. Evaluation raises, since a substitute would misstate the results.
+        for k in range(MAX_SUBSTITUTES + 1):
+            j = (i + k) % len(self.instances)
+            try:
+                return self._item(j)
+            except _Undecodable as e:
+                if e.path not in self.bad_images:
+                    self.bad_images.add(e.path)
+                    _log.warning("cannot decode %s (damaged file, skipped; %d so far); regenerate or "
+                                 "re-extract it", e.path, len(self.bad_images))
+        raise PoselectrError(
+            f"{MAX_SUBSTITUTES + 1} images in a row cannot be decoded (last: {sorted(self.bad_images)[-1]}); "
+            f"the dataset is damaged: regenerate or re-extract it"
+        )
+
+    def _item(self, i: int) -> dict[str, torch.Tensor]:
         inst = self.instances[i]
         rng = self._rng(i) if self.train else None
         box = self.crop_box(i, rng)
         img = cv2.imread(str(inst.rgb_path), cv2.IMREAD_COLOR)
         if img is None:
+            if self.train:
+                raise _Undecodable(str(inst.rgb_path))
             raise PoselectrError(f"cannot decode {inst.rgb_path}; the file is damaged: re-extract or regenerate it")
         S = self.input_size
         # Pixels outside the frame become black, as the runtime's crop does.

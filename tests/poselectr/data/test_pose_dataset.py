@@ -120,3 +120,22 @@ def test_dataloader_batches_and_bad_arguments(tiny_root: Path) -> None:
         PoseCropDataset(tiny_root, "train", min_visib=1.01)
     sub = PoseCropDataset(tiny_root, "train", obj_ids=[2], min_visib=0.0)
     assert {i.obj_id for i in sub.instances} == {2} and int(sub[0]["obj_index"]) == 1
+
+
+def test_damaged_image_is_skipped_in_training_and_an_error_in_eval(tmp_path: Path, tiny_root: Path, caplog) -> None:
+    import logging
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(tiny_root, root)
+    train = PoseCropDataset(root, "train", input_size=32, train=True, seed=0, min_visib=0.0)
+    victim = train.instances[0].rgb_path
+    victim.write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    with caplog.at_level(logging.WARNING, logger="poselectr.data.dataset"):
+        item = train[0]
+    assert item["image"].shape == (3, 32, 32)
+    assert (int(item["scene_id"]), int(item["im_id"])) != (train.instances[0].scene_id, train.instances[0].im_id)
+    assert train.bad_images == {str(victim)} and str(victim) in caplog.text
+    evaluation = PoseCropDataset(root, "train", input_size=32, min_visib=0.0)
+    with pytest.raises(PoselectrError, match="cannot decode .*000000.png"):
+        evaluation[0]
