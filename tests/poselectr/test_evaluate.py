@@ -1,0 +1,43 @@
+import json
+
+import numpy as np
+import pytest
+
+from poselectr.cli import main
+from poselectr.evaluate import PoseRecord, markdown_table, score
+from runtime.metadata import ObjectInfo
+
+OBJS = [ObjectInfo(1, "box", 0.1, False, (-0.05,) * 3, (0.1,) * 3),
+        ObjectInfo(2, "can", 0.1, True, (-0.05,) * 3, (0.1,) * 3)]
+
+
+def _rec(obj_id, dt):
+    t = np.array([0.0, 0.0, 0.5])
+    return PoseRecord(obj_id, 0, 0, np.eye(3), t + dt, np.eye(3), t)
+
+
+def test_score_counts_poses_within_a_tenth_of_the_diameter():
+    pts = {1: np.random.default_rng(0).normal(size=(200, 3)) * 0.03, 2: np.zeros((1, 3))}
+    recs = [_rec(1, [0.009, 0, 0]), _rec(1, [0.011, 0, 0]), _rec(2, [0, 0, 0.002])]
+    s = score(recs, OBJS, pts)
+    assert s["per_object"]["box"]["add_or_adds"] == pytest.approx(50.0)
+    assert s["per_object"]["can"]["add_or_adds"] == 100.0 and s["per_object"]["can"]["symmetric"]
+    assert s["mean"]["add_or_adds"] == pytest.approx(75.0)
+    assert "| **mean** | 3 | 75.0 |" in markdown_table(s)
+
+
+def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
+    flags = ["--batch-size", "4", "--steps-per-epoch", "2", "--epochs", "1", "--workers", "0",
+             "--no-progress", "--val-limit", "4"]
+    out = tmp_path / "abl"
+    assert main(["ablate", "--data", str(small_bop), "--variants", "full,no-attention",
+                 "--out", str(out), "--minutes", "5", "--", *flags]) == 0
+    table = (out / "ablation.md").read_text()
+    assert "PoseLecTr* (no spatial attention)" in table and "| PoseLecTr |" in table
+    ev = tmp_path / "ev"
+    assert main(["eval", "--checkpoint", str(out / "full" / "last.pt"), "--data", str(small_bop),
+                 "--out", str(ev), "--bop-csv", str(ev / "r.csv")]) == 0
+    summary = json.loads((ev / "eval.json").read_text())
+    assert set(summary["per_object"]) == {"block", "can", "ell"}
+    assert (ev / "accuracy_vs_threshold.png").stat().st_size > 1000
+    assert (ev / "r.csv").read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
