@@ -22,7 +22,7 @@ COMMANDS: dict[str, str] = {
     "export": "export.cli",
     "parity": "export.parity_cli",
     "run": "runtime.cli",
-    "demo": "runtime.demo_cli",
+    "demo": "poselectr.commands.demo",
     "calibrate": "calibration.cli",
     "bench": "poselectr.commands.bench",
 }
