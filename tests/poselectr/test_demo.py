@@ -1,0 +1,37 @@
+"""The demo runs end to end on a rendered scene and refuses models it cannot show."""
+
+import torch
+
+from export.onnx_export import export_onnx
+from poselectr.cli import main
+from poselectr.config import make_config
+from poselectr.models import build_model
+from runtime.metadata import ModelMetadata, ObjectInfo
+
+
+def _model(tmp_path, names):
+    cfg = make_config("edge", num_objects=len(names))
+    torch.manual_seed(0)
+    objects = tuple(ObjectInfo(i + 1, n, 0.1, False, (-0.05,) * 3, (0.1,) * 3)
+                    for i, n in enumerate(names))
+    path = tmp_path / "m.onnx"
+    export_onnx(build_model(cfg.model).eval(), ModelMetadata(input_size=128, objects=objects), path,
+                dynamic_batch=True)
+    return path
+
+
+def test_demo_prints_poses_and_saves_a_recording(tmp_path, capsys):
+    model = _model(tmp_path, ["block", "can"])
+    rrd = tmp_path / "demo.rrd"
+    assert main(["demo", "--model", str(model), "--frames", "3", "--rrd", str(rrd),
+                 "--overlay", str(tmp_path / "strip.png")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("frame ") == 3 and "ADD(-S) 0.1d accuracy" in out and "block:" in out
+    assert rrd.stat().st_size > 10_000 and (tmp_path / "strip.png").stat().st_size > 1000
+
+
+def test_demo_refuses_unknown_objects_and_missing_model(tmp_path, capsys):
+    assert main(["demo", "--model", str(_model(tmp_path, ["teapot"])), "--no-rerun"]) == 2
+    assert "none of the built-in synthetic objects" in capsys.readouterr().err
+    assert main(["demo", "--model", str(tmp_path / "nope.onnx")]) == 2
+    assert "not found" in capsys.readouterr().err
