@@ -91,6 +91,7 @@ def write_contact_sheet(path: str | Path, root: str | Path, split: str = "train"
     """Write `contact_sheet(...)` as a PNG; returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), contact_sheet(root, split, n, cols)):
+    # Level 9: a sheet is written once and may be committed, so size beats speed here.
+    if not cv2.imwrite(str(path), contact_sheet(root, split, n, cols), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise PoselectrError(f"could not write {path}; choose a .png path in a writable folder")
     return path
