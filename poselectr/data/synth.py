@@ -10,7 +10,6 @@ files as soon as the scene is complete (an interrupted run leaves complete scene
 from __future__ import annotations
 
 import json
-import logging
 import math
 import shutil
 import time
@@ -25,7 +24,6 @@ from poselectr.data.objects import ObjectModel, occluder_shapes
 from poselectr.data.scenes import SceneParams, image_rng, random_background, sample_scene
 from runtime.errors import PoselectrError
 
-log = logging.getLogger(__name__)
 
 # LINEMOD's camera (BOP's lm/camera.json), at 640x480.
 LINEMOD_K = ((572.4114, 0.0, 325.2611), (0.0, 573.57043, 242.04899), (0.0, 0.0, 1.0))
