@@ -1,0 +1,157 @@
+"""`poselectr bench` end to end on a tiny random-weight model: every JSON field, no timing asserts.
+
+The machine is shared and noisy, so nothing here checks a latency; it checks that every
+measurement ran, in its own process, and that the report is complete and consistent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from poselectr.checkpoint import save_checkpoint
+from poselectr.cli import main
+from poselectr.config import make_config
+from poselectr.models import build_model
+
+TINY = dict(input_size=64, dim=32, heads=2, head_hidden=32, num_objects=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    cfg = make_config("edge", **TINY)
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    objects = [dict(obj_id=i + 1, name=f"obj{i + 1}", diameter=0.1, symmetric=i == 1,
+                    bbox_min=(-0.05,) * 3, bbox_size=(0.1,) * 3) for i in range(2)]
+    save_checkpoint(path, {"config": cfg.to_dict(), "model": model.state_dict(), "objects": objects})
+    return path
+
+
+@pytest.fixture(scope="module")
+def report(tiny_checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    rc = main(["bench", "--checkpoint", str(tiny_checkpoint), "--out", str(out),
+               "--backends", "torch-fp32,ort-fp32,ort-int8", "--threads", "1", "--batch", "1,2",
+               "--runs", "4", "--rounds", "2", "--warmup", "1", "--max-seconds", "0.5",
+               "--e2e-frames", "3", "--sizes", "64", "--orders", "3", "--nodes", "4",
+               "--scaling-runs", "2", "--calib-count", "4"])
+    assert rc == 0
+    rep = json.loads((out / "bench.json").read_text())
+    return rep, out
+
+
+def _finite(x):
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def test_report_has_every_section(report):
+    rep, out = report
+    for key in ("schema", "created", "machine", "model", "settings", "backends", "accuracy", "probe",
+                "efficiency", "e2e", "scaling", "skipped", "contention", "targets", "seconds",
+                "markdown"):
+        assert key in rep, key
+    assert rep["schema"] == "poselectr-bench-1"
+    assert rep["skipped"] == [], rep["skipped"]
+    assert (out / "bench.md").read_text() == rep["markdown"]
+    assert (out / "model.onnx").is_file() and (out / "model.int8.onnx").is_file()
+    assert rep["accuracy"] is None  # no --data
+
+
+def test_backend_rows(report):
+    rep, _ = report
+    rows = {(r["backend"], r["threads"], r["batch"]): r for r in rep["backends"]}
+    assert set(rows) == {(b, 1, n) for b in ("torch-fp32", "ort-fp32", "ort-int8") for n in (1, 2)}
+    for r in rows.values():
+        lat = r["latency_ms"]
+        assert lat["runs"] == r["runs"] >= 2
+        assert lat["min"] <= lat["p50"] <= lat["p90"] <= lat["p99"]
+        assert len(lat["round_medians"]) == 2
+        for key in ("throughput_ips", "file_bytes", "rss_peak_mb", "rss_after_import_mb",
+                    "rss_model_mb", "ratio_vs_torch", "ratio_vs_ort_fp32", "speedup_vs_torch", "load_s"):
+            assert _finite(r[key]), (key, r[key])
+        assert r["rss_peak_mb"] >= r["rss_after_import_mb"] > 0
+        assert "accuracy_add_s_0.1d" in r
+    assert rows[("torch-fp32", 1, 1)]["ratio_vs_torch"] == pytest.approx(1.0)
+    assert rows[("ort-fp32", 1, 1)]["ratio_vs_ort_fp32"] == pytest.approx(1.0)
+    # the runtime backends never import torch: their processes stay far below torch's RSS
+    assert rows[("ort-int8", 1, 1)]["rss_after_import_mb"] < rows[("torch-fp32", 1, 1)]["rss_after_import_mb"]
+    assert rows[("ort-int8", 1, 1)]["file_bytes"] < rows[("ort-fp32", 1, 1)]["file_bytes"]
+
+
+def test_model_and_macs(report):
+    rep, _ = report
+    m = rep["model"]
+    assert m["preset"] == "edge" and m["config"]["input_size"] == 64 and m["objects"] == 2
+    macs = m["macs_onnx"]
+    assert 0 < macs["int8_executed"] <= macs["int8_qdq"] <= macs["total"]
+    # the ONNX count and torch's FLOP counter agree to a few percent (norms/activations aside)
+    assert macs["total"] == pytest.approx(m["macs"], rel=0.05)
+    assert any("/head/" in n for n in macs["float_nodes"])  # the pose head stays float
+    assert 0 < m["file_ratio_int8_vs_fp32"] < 1
+    assert "random" in m["calibration"]
+
+
+def test_efficiency_probe_and_targets(report):
+    rep, _ = report
+    eff = rep["efficiency"]["rows"]
+    assert {(e["backend"], e["batch"]) for e in eff} == {("ort-int8", 1), ("ort-int8", 2)}
+    for e in eff:
+        assert _finite(e["achieved_gops"]) and e["achieved_gops"] > 0
+        peaks = e["peaks"]
+        assert peaks["cores"] == 1
+        assert "clock_source" in peaks and "vnni" in peaks and "amx" in peaks
+        if peaks["vnni"]:
+            assert _finite(e["fraction_vnni_peak"]) and peaks["vnni"]["source"]
+    probe = rep["probe"]
+    assert "compiled" in probe and "ort_int8_gemm" in probe
+    assert _finite(probe["ort_int8_gemm"]["1"]["gmacs"])
+    names = [t["target"] for t in rep["targets"]]
+    assert len(names) == 5
+    for t in rep["targets"]:
+        assert set(t) >= {"value", "goal", "met", "threads", "batch"}
+        assert t["threads"] == 1  # only one thread count measured
+        assert t["met"] in (True, False)
+
+
+def test_end_to_end(report):
+    rep, _ = report
+    e2e = {(e["backend"], e["threads"], e["undistort"]): e for e in rep["e2e"]}
+    assert set(e2e) == {("ort-int8", 1, True), ("ort-fp32", 1, True), ("ort-int8", 1, False)}
+    for e in e2e.values():
+        assert e["frames"] == 3 and _finite(e["fps"]) and e["fps"] > 0
+        stages = e["stage_ms"]
+        assert set(stages) == {"capture", "preprocess", "inference", "postprocess"}
+        assert stages["capture"] == 0.0 and stages["inference"] > 0
+        assert "640x480" in e["frame"]
+
+
+def test_scaling(report):
+    rep, _ = report
+    sc = rep["scaling"]
+    for key in ("input_size", "order"):
+        (row,) = sc[key]
+        for field in ("macs", "graph_block_macs", "graph_block_mac_share", "torch-fp32", "ort-fp32",
+                      "ort-int8", "int8_vs_torch", "int8_vs_ort_fp32"):
+            assert _finite(row[field]), (key, field)
+    nodes = sc["nodes"]
+    (row,) = nodes["rows"]
+    assert row["graph_nodes"] == 4 and row["grid"] == 2
+    assert nodes["preset_nodes"] == 4  # 64 px / 16 = 4x4 tokens, distilled to 2x2
+    for field in ("propagation_macs", "projection_macs", "torch-fp32", "ort-fp32", "share_ort-fp32",
+                  "share_macs"):
+        assert _finite(row[field]), field
+
+
+def test_bad_arguments_are_named(tiny_checkpoint, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "--checkpoint", str(tiny_checkpoint), "--backends", "tensorrt"])
+    assert "unknown backend" in capsys.readouterr().err
+    rc = main(["bench", "--checkpoint", str(tiny_checkpoint), "--preset", "paper",
+               "--out", str(tmp_path)])
+    assert rc == 2
+    assert "preset" in capsys.readouterr().err
