@@ -35,7 +35,8 @@ import torch
 from poselectr.data.augment import ColorAugment
 from poselectr.data.bop import BopReader, Detection, Instance, box_iou, load_detections
 from runtime.errors import PoselectrError
-from runtime.geometry import TRANSLATION_MODES, crop_matrix, encode_translation, square_box
+from runtime.geometry import TRANSLATION_MODES, encode_translation, square_box
+from runtime.preprocess import crop as runtime_crop
 
 _log = logging.getLogger(__name__)
 
@@ -224,11 +225,9 @@ class PoseCropDataset(torch.utils.data.Dataset):
                 raise _Undecodable(str(inst.rgb_path))
             raise PoselectrError(f"cannot decode {inst.rgb_path}; the file is damaged: re-extract or regenerate it")
         S = self.input_size
-        # Pixels outside the frame become black, as the runtime's crop does.
-        crop = cv2.warpAffine(
-            img, crop_matrix(box, S), (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-        )
-        crop = cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)
+        # The runtime's own crop (same map, interpolation and black border), so training crops
+        # and deployed crops cannot drift apart.
+        crop = cv2.cvtColor(runtime_crop(img, box, S), cv2.COLOR_BGR2RGB)
         if self.augment is not None and rng is not None:
             x = self.augment(crop, rng)
         else:
