@@ -228,7 +228,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         if rank == 0:
             save_checkpoint(last_path, snapshot(epoch + 1, 0))
             if improved:
-                save_checkpoint(out / "best.pt", snapshot(epoch + 1, 0))
+                save_checkpoint(out / "best.pt", deployable(snapshot(epoch + 1, 0)))
             with (out / "metrics.jsonl").open("a") as f:
                 f.write(json.dumps(entry) + "\n")
             plot_curves(history, out / "curves.png")
@@ -242,6 +242,13 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     if rank == 0 and stopped_early:
         log.info("early stop: validation ADD(-S) did not improve for %d epochs", stale)
     return TrainResult(best, len(history), history, out / "best.pt")
+
+
+def deployable(snapshot: dict) -> dict:
+    """A checkpoint without optimizer/RNG state: what eval, export and users need (1/3 the size);
+    `last.pt` keeps everything for --resume."""
+    keep = ("config", "model", "epoch", "history", "best_metric", "objects")
+    return {k: snapshot[k] for k in keep}
 
 
 def validate(model, dataset, objects, points, cfg: Config, batch_size: int = 64) -> dict:
