@@ -93,8 +93,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "per round; default 8)")
     p.add_argument("--backends", type=_names, default=list(BACKENDS),
                    help="subset of " + ",".join(BACKENDS) + " (OpenVINO ones need `openvino`)")
-    p.add_argument("--data", help="held-out dataset for ADD(-S) 0.1d accuracy per backend")
+    p.add_argument("--data", help="BOP dataset root: ADD(-S) 0.1d per backend on --split")
+    p.add_argument("--split", default="test", help="split of --data to score (default test)")
     p.add_argument("--data-limit", type=int, default=0, help="evaluate at most this many crops (0: all)")
+    p.add_argument("--calib-split", default="train",
+                   help="split of --data to calibrate int8 on when --int8/--calib are not given")
     p.add_argument("--calib", help="int8 calibration set folder (calibration.calib_set); default: "
                    "--data crops if given, else random smooth images normalized as the runtime does")
     p.add_argument("--calib-count", type=int, default=64, help="calibration crops (default 64)")
@@ -453,12 +456,13 @@ class Bench:
                     f"calibration set {a.calib} ({len(cs)} crops, sha256 {cs.sha256[:12]})")
         if a.data:
             images, index = [], []
-            batches, _ = evaluation_set(a.data, self.cfg, self.meta, limit=n)
+            # calibrate on another split than the one scored, as a deployment would
+            batches, _ = evaluation_set(a.data, self.cfg, self.meta, a.calib_split, n)
             for b in batches():
                 images.append(np.asarray(b["image"], np.float32))
                 index.append(np.asarray(b["obj_index"], np.int64))
             images, index = np.concatenate(images)[:n], np.concatenate(index)[:n]
-            return images, index, f"{len(images)} crops of {a.data}"
+            return images, index, f"{len(images)} crops of {a.data}/{a.calib_split}"
         images = random_crops(self.meta, n, seed=1)
         index = np.arange(len(images), dtype=np.int64) % len(self.meta.objects)
         return (images, index, f"{len(images)} random smooth 8-bit images normalized by the "
@@ -531,7 +535,7 @@ class Bench:
         from poselectr.evaluate import predict, score
 
         a = self.args
-        batches, points = evaluation_set(a.data, self.cfg, self.meta, limit=a.data_limit or None)
+        batches, points = evaluation_set(a.data, self.cfg, self.meta, a.split, a.data_limit or None)
         out = {}
         for backend in backends:
             predictor = make_predictor(backend, self.model, model_file(backend, files), max(a.threads))
@@ -816,8 +820,8 @@ def make_predictor(backend: str, model, path: Path, threads: int):
 def evaluation_hook():
     """The held-out dataset module, or PoselectrError saying why there is none.
 
-    The one place `--data` meets poselectr/data/dataset.py, so that its API can change
-    without touching the rest of the benchmark.
+    `--data` meets poselectr/data/dataset.py only through here and `evaluation_set`, so that
+    its API can change without touching the rest of the benchmark.
     """
     from runtime.errors import PoselectrError
 
@@ -831,20 +835,22 @@ def evaluation_hook():
     return dataset
 
 
-def evaluation_set(data: str, cfg, meta, limit: int | None = None):
-    """(batches_fn, points) for `evaluate.predict` / `evaluate.score` on a held-out set.
+def evaluation_set(data: str, cfg, meta, split: str = "test", limit: int | None = None,
+                   batch_size: int = 64):
+    """(batches_fn, points) for `evaluate.predict` / `evaluate.score` on a BOP split.
 
-    batches_fn() yields dicts with image (B,3,S,S), obj_index, obj_id, K, box, R, t, scene_id,
-    im_id (what evaluate.predict reads); points maps obj_id -> (m, 3) model points [m].
+    The crops `poselectr eval` scores (ground-truth boxes, no jitter, a seeded subset when
+    `limit`): batches_fn() yields dicts with image (B,3,S,S), obj_index, obj_id, K, box, R, t,
+    scene_id, im_id; points maps obj_id -> (m, 3) model points [m].
     """
-    from runtime.errors import PoselectrError
+    evaluation_hook()
+    from poselectr.commands.common import eval_dataset, model_points
+    from poselectr.train import iterate
 
-    dataset = evaluation_hook()
-    make = getattr(dataset, "evaluation_set", None)
-    if make is None:
-        raise PoselectrError("poselectr.data.dataset has no evaluation_set(data, cfg, meta, limit) "
-                             "-> (batches_fn, points) yet; hook it up in poselectr/commands/bench.py")
-    return make(data, cfg, meta, limit=limit)
+    ids = [o.obj_id for o in meta.objects]
+    ds = eval_dataset(Path(data), split, ids, cfg.model.input_size, cfg.model.translation, limit or 0)
+    points = model_points(ds.reader, ids)
+    return (lambda: iterate(ds, batch_size)), points
 
 
 def count_model_macs(model, input_size: int) -> int:

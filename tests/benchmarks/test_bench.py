@@ -155,3 +155,49 @@ def test_bad_arguments_are_named(tiny_checkpoint, tmp_path, capsys):
                "--out", str(tmp_path)])
     assert rc == 2
     assert "preset" in capsys.readouterr().err
+
+
+def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint, tmp_path, monkeypatch):
+    """--data goes through bench.evaluation_set (the dataset module's one entry point); here it
+    is replaced by a generated held-out set whose ground truth is the pose the untrained
+    network's output bias decodes to, for half the crops, and a pose 0.5 m away for the rest."""
+    import numpy as np
+
+    from poselectr.commands import bench
+    from runtime.geometry import decode_pose
+    from runtime.metadata import ModelMetadata, ObjectInfo
+
+    S, n = TINY["input_size"], 8
+    meta = ModelMetadata(input_size=S, objects=(ObjectInfo(1, "o", 0.1, False, (-0.05,) * 3, (0.1,) * 3),))
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    box = np.tile([320.0, 240.0, 100.0], (n, 1))
+    code = np.tile([1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 1.0], (n, 1))
+    R, t = decode_pose(code, K, box, "site")
+    t[n // 2:, 2] += 0.5
+    batch = {"image": bench.random_crops(meta, n, seed=5), "obj_index": np.zeros(n, np.int64),
+             "obj_id": np.ones(n, np.int64), "K": np.tile(K, (n, 1, 1)), "box": box, "R": R, "t": t,
+             "scene_id": np.zeros(n, np.int64), "im_id": np.arange(n)}
+    points = {1: np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3)),
+              2: np.random.default_rng(1).uniform(-0.05, 0.05, (200, 3))}
+    calls = []
+
+    def fake_set(data, cfg, meta_, split="test", limit=None, batch_size=64):
+        calls.append((data, split, limit))
+        return (lambda: iter([batch])), points
+
+    monkeypatch.setattr(bench, "evaluation_set", fake_set)
+    rc = main(["bench", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path), "--data", "DATA",
+               "--data-limit", "8", "--backends", "torch-fp32,ort-fp32,ort-int8", "--threads", "1",
+               "--batch", "1", "--runs", "2", "--rounds", "1", "--warmup", "1", "--max-seconds", "0.3",
+               "--e2e-frames", "0", "--no-scaling", "--no-probe", "--calib-count", "4"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "bench.json").read_text())
+    assert ("DATA", "train", 4) in calls and ("DATA", "test", 8) in calls  # calibrate, then score
+    assert "DATA/train" in rep["model"]["calibration"]
+    acc = rep["accuracy"]
+    assert set(acc) == {"torch-fp32", "ort-fp32", "ort-int8"}
+    for name, a in acc.items():
+        assert a["n"] == n and a["mean_add_or_adds"] == pytest.approx(50.0), name
+        assert a["change_vs_torch"] == pytest.approx(0.0)
+    for r in rep["backends"]:
+        assert r["accuracy_add_s_0.1d"] == pytest.approx(50.0)

@@ -1,0 +1,291 @@
+"""int8 quantization and ONNX Runtime session variants, measured against the shipped int8 model.
+
+    python benchmarks/quant_variants.py --fp32 OUT/model.onnx [--out DIR] [--threads 2]
+        [--runs 200] [--rounds 10] [--calib DIR] [--only NAME,...] [--no-session]
+
+Each variant re-quantizes the fp32 model with ORT's `quantize_static` (the same QDQ recipe as
+export/quantize.py, with one option changed) or runs the shipped int8 model with other session
+options. Per variant: file size; latency at batch 1 in its own process, interleaved with all the
+others (`poselectr bench`'s machinery), as a paired ratio against the shipped int8 model and
+ORT fp32; output drift against fp32 on held-out random crops (SQNR of the 12 outputs, centred
+over the crops: with random weights this is the only accuracy proxy there is; redo on a
+trained checkpoint with ADD(-S)); what is left of QDQ in ORT's optimized graph and the
+profiler's int8 / Q-DQ / float kernel-time split. These are experiments for the export owner:
+nothing here changes export/quantize.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+# ops with QDQ-aware kernels or pass-through handling in ORT, for the "more ops" variant
+MORE_OPS = ["Relu", "Add", "MaxPool", "Concat", "Transpose", "Reshape", "Squeeze", "Unsqueeze",
+            "Gather", "Split"]
+
+
+def graph_nodes(fp32: Path) -> dict[str, list[str]]:
+    """Node-name groups of the exported fp32 graph the variants include or exclude."""
+    import onnx
+
+    g = onnx.load(str(fp32)).graph
+    inits = {i.name for i in g.initializer}
+    mm = [n for n in g.node if n.op_type == "MatMul"]
+    return {
+        "head": [n.name for n in g.node if n.op_type in ("Gemm", "MatMul") and "/head/" in n.name],
+        "head_out": [n.name for n in g.node if n.op_type in ("Gemm", "MatMul") and "/head/out" in n.name],
+        "legendre": [n.name for n in mm if n.name.startswith("/graph.")],
+        "legendre_weights": [n.input[0] for n in mm if n.name.startswith("/graph.") and n.input[0] in inits],
+        # activation x activation products: Q K^T and attention x V
+        "attention_act": [n.name for n in mm if "/stages." in n.name
+                          and not ({n.input[0], n.input[1]} & inits)],
+    }
+
+
+def quantize_variant(fp32: Path, out: Path, images, obj_index, *, op_types=("Conv", "MatMul", "Gemm"),
+                     exclude: list[str] | None = None, per_channel: bool = True,
+                     extra: dict | None = None, activation: str = "QUInt8") -> Path:
+    """export/quantize.py's recipe (QDQ, MinMax, u8 activations, s8 per-channel weights, pose
+    head float by default) with the given options changed."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from export.onnx_export import set_metadata, write_model_atomic
+    from export.quantize import ArrayReader, _with_precision, default_float_nodes, read_metadata
+
+    import onnx
+
+    meta = read_metadata(fp32)
+    exclude = default_float_nodes(fp32) if exclude is None else exclude
+    options = {"ActivationSymmetric": False, "WeightSymmetric": True, **(extra or {})}
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+        q = Path(tmp) / "q.onnx"
+        quantize_static(str(pre), str(q), ArrayReader(images, obj_index), quant_format=QuantFormat.QDQ,
+                        op_types_to_quantize=list(op_types), per_channel=per_channel,
+                        activation_type=getattr(QuantType, activation), weight_type=QuantType.QInt8,
+                        nodes_to_exclude=list(exclude), calibrate_method=CalibrationMethod.MinMax,
+                        extra_options=options)
+        proto = onnx.load(str(q))
+    set_metadata(proto, _with_precision(meta, "int8"))
+    write_model_atomic(proto, out)
+    return out
+
+
+def variants(fp32: Path) -> dict[str, dict]:
+    """name -> {"doc": what changed, "kwargs": quantize_variant options} (None: the shipped one)."""
+    from onnxruntime.quantization import QuantType
+
+    g = graph_nodes(fp32)
+    base_ops = ["Conv", "MatMul", "Gemm"]
+    relu = base_ops + ["Relu"]
+    per_tensor_legendre = {w: [{"quant_type": QuantType.QInt8, "symmetric": True}]
+                           for w in g["legendre_weights"]}
+    return {
+        "shipped": {"doc": "export/quantize.py as it is", "kwargs": None},
+        "relu": {"doc": "+ Relu in op_types_to_quantize (the quantizer folds Relu into the conv's "
+                        "output scale instead of requantizing DQ->Q after it)",
+                 "kwargs": {"op_types": relu}},
+        "relu+legendre-float": {"doc": "relu, and the Legendre propagation MatMuls left float "
+                                       "(ORT cannot fuse them: per-channel along the reduction axis)",
+                                "kwargs": {"op_types": relu, "exclude": g["head"] + g["legendre"]}},
+        "relu+legendre-per-tensor": {"doc": "relu, the Legendre basis quantized per tensor so the "
+                                            "MatMul fuses to QLinearMatMul",
+                                     "kwargs": {"op_types": relu,
+                                                "extra": {"TensorQuantOverrides": per_tensor_legendre}}},
+        "relu+head-hidden-int8": {"doc": "relu, and the head's two hidden Gemms int8 (its output "
+                                         "Gemm stays float)",
+                                  "kwargs": {"op_types": relu, "exclude": g["head_out"]}},
+        "relu+head-int8": {"doc": "relu, and the whole head int8 (DESIGN warns: output scale)",
+                           "kwargs": {"op_types": relu, "exclude": []}},
+        "relu+attn-float": {"doc": "relu, attention's activation x activation MatMuls float",
+                            "kwargs": {"op_types": relu, "exclude": g["head"] + g["attention_act"]}},
+        "relu+per-tensor": {"doc": "relu, per-tensor weights everywhere",
+                            "kwargs": {"op_types": relu, "per_channel": False}},
+        "relu+more-ops": {"doc": "relu, and Add/MaxPool/Concat/shape ops quantized too (fewer "
+                                 "float islands, more QDQ fusion)",
+                          "kwargs": {"op_types": base_ops + MORE_OPS}},
+        "combined": {"doc": "relu + Legendre float + head hidden Gemms int8",
+                     "kwargs": {"op_types": relu, "exclude": g["head_out"] + g["legendre"]}},
+    }
+
+
+SESSION_VARIANTS = {
+    "runtime default": {"doc": "PoseSession: opt all, spinning off", "options": None},
+    "raw session": {"doc": "the same options through InferenceSession.run (no PoseSession checks)",
+                    "options": {}},
+    "spinning on": {"doc": "session.intra_op.allow_spinning=1", "options": {"spinning": True}},
+    "opt extended": {"doc": "graph optimization level extended (no NCHWc/NHWC layout passes)",
+                     "options": {"optimization": "extended"}},
+    "opt basic": {"doc": "graph optimization level basic", "options": {"optimization": "basic"}},
+    "no QDQ fusion": {"doc": "session.disable_quant_qdq=1 (DQ -> float op -> Q everywhere)",
+                      "options": {"config": {"session.disable_quant_qdq": "1"}}},
+    "QDQ cleanup": {"doc": "session.enable_quant_qdq_cleanup=1",
+                    "options": {"config": {"session.enable_quant_qdq_cleanup": "1"}}},
+    "dynamic block base 4": {"doc": "session.dynamic_block_base=4 (finer work split)",
+                             "options": {"config": {"session.dynamic_block_base": "4"}}},
+    "gelu approximation": {"doc": "optimization.enable_gelu_approximation=1",
+                           "options": {"config": {"optimization.enable_gelu_approximation": "1"}}},
+    "x64quantprecision": {"doc": "session.x64quantprecision=1",
+                          "options": {"config": {"session.x64quantprecision": "1"}}},
+}
+
+
+def outputs(path: Path, images, idx):
+    from runtime.session import PoseSession
+
+    return PoseSession(path, threads=1).infer(images, idx)
+
+
+def sqnr_db(ref, got) -> float:
+    import numpy as np
+
+    signal = ref - ref.mean(axis=0, keepdims=True)
+    noise = got - ref
+    return float(10 * np.log10((signal ** 2).sum() / max((noise ** 2).sum(), 1e-30)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import numpy as np
+
+    import profile_int8
+    from export.quantize import read_metadata
+    from poselectr.commands import bench
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--fp32", required=True, type=Path, help="fp32 model from `poselectr bench`/export")
+    p.add_argument("--int8", type=Path, help="the shipped int8 model (default: quantized here as shipped)")
+    p.add_argument("--out", type=Path, default=Path("bench-variants"))
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--runs", type=int, default=200)
+    p.add_argument("--rounds", type=int, default=10)
+    p.add_argument("--max-seconds", type=float, default=6.0)
+    p.add_argument("--calib", help="calibration set folder (default: 64 random crops as bench uses)")
+    p.add_argument("--only", help="comma-separated quantization variant names")
+    p.add_argument("--no-session", action="store_true", help="skip the session-option variants")
+    p.add_argument("--no-profile", action="store_true", help="skip the per-variant ORT profile")
+    a = p.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    meta = read_metadata(a.fp32)
+    if a.calib:
+        from calibration.calib_set import load_calibration_set
+
+        cs = load_calibration_set(a.calib, meta.input_size)
+        images, idx = np.asarray(cs.images, np.float32), np.asarray(cs.obj_index, np.int64)
+    else:
+        images = bench.random_crops(meta, 64, seed=1)
+        idx = np.arange(len(images), dtype=np.int64) % len(meta.objects)
+    held = bench.random_crops(meta, 64, seed=3)
+    held_idx = np.arange(len(held), dtype=np.int64) % len(meta.objects)
+    ref = outputs(a.fp32, held, held_idx)
+
+    from export.quantize import quantize_int8
+
+    table = variants(a.fp32)
+    if a.only:
+        keep = set(a.only.split(",")) | {"shipped"}
+        table = {k: v for k, v in table.items() if k in keep}
+    files: dict[str, Path] = {}
+    results: dict[str, dict] = {}
+    for name, v in table.items():
+        path = a.out / (re.sub(r"[^a-z0-9]+", "-", name) + ".int8.onnx")
+        try:
+            if v["kwargs"] is None:
+                if a.int8:
+                    path = a.int8
+                else:
+                    quantize_int8(a.fp32, path, images, idx)
+            else:
+                quantize_variant(a.fp32, path, images, idx, **v["kwargs"])
+        except Exception as e:  # noqa: BLE001 - a variant ORT refuses is a result too
+            results[name] = {"doc": v["doc"], "error": f"{type(e).__name__}: {str(e)[:300]}"}
+            continue
+        files[name] = path
+        got = outputs(path, held, held_idx)
+        r = {"doc": v["doc"], "path": str(path), "bytes": path.stat().st_size,
+             "sqnr_db": sqnr_db(ref, got), "max_abs_diff": float(np.abs(got - ref).max())}
+        if not a.no_profile:
+            prof = profile_int8.profile(str(path), a.threads, 100, 1, "all", False, {})
+            r.update({k: prof[k] for k in ("share_int8_kernels", "share_qdq", "share_float")})
+            r["leftover_qdq"] = sum(q["count"] for q in prof["leftover_qdq"])
+            r["optimized_ops"] = prof["optimized_op_counts"]
+        results[name] = r
+
+    S = meta.input_size
+    workers = [bench.Worker("ort-fp32", {"setup": "ort", "path": str(a.fp32), "threads": a.threads,
+                                         "batch": 1, "input_size": S}, a.out / "logs")]
+    for name, path in files.items():
+        workers.append(bench.Worker(name, {"setup": "ort", "path": str(path), "threads": a.threads,
+                                           "batch": 1, "input_size": S}, a.out / "logs"))
+    skipped: list[dict] = []
+    done = {w.name: bench.latency_stats(w.rounds)
+            for w in bench.interleave(workers, a.runs, a.rounds, 20, a.max_seconds, skipped)}
+    base = done.get("shipped")
+    for name, r in results.items():
+        if name in done:
+            r["p50_ms"] = done[name]["p50"]
+            r["vs_shipped"] = bench.paired_ratio(done[name], base) if base else None
+            r["vs_ort_fp32"] = bench.paired_ratio(done[name], done["ort-fp32"]) if "ort-fp32" in done else None
+    session: dict[str, dict] = {}
+    if not a.no_session and "shipped" in files:
+        workers = [bench.Worker(f"session-{name}", {"setup": "ort", "path": str(files["shipped"]),
+                                                    "threads": a.threads, "batch": 1, "input_size": S,
+                                                    "options": v["options"]}, a.out / "logs")
+                   for name, v in SESSION_VARIANTS.items()]
+        sdone = {w.name[len("session-"):]: bench.latency_stats(w.rounds)
+                 for w in bench.interleave(workers, a.runs, a.rounds, 20, a.max_seconds, skipped)}
+        sbase = sdone.get("runtime default")
+        for name, v in SESSION_VARIANTS.items():
+            session[name] = {"doc": v["doc"], **({"p50_ms": sdone[name]["p50"],
+                                                  "vs_default": bench.paired_ratio(sdone[name], sbase)}
+                                                 if name in sdone and sbase else {"error": "failed"})}
+    report = {"fp32": str(a.fp32), "threads": a.threads, "batch": 1, "runs": a.runs,
+              "rounds": a.rounds, "fp32_bytes": a.fp32.stat().st_size,
+              "ort_fp32_p50_ms": done.get("ort-fp32", {}).get("p50"),
+              "quantization": results, "session": session, "skipped": skipped}
+    (a.out / "variants.json").write_text(json.dumps(report, indent=1))
+    md = markdown(report)
+    (a.out / "variants.md").write_text(md)
+    print(md)
+    return 0
+
+
+def markdown(r: dict) -> str:
+    def f(v, fmt="{:.2f}"):
+        return "–" if v is None else fmt.format(v)
+
+    L = [f"### int8 variants ({r['threads']} threads, batch 1, {r['runs']} runs in {r['rounds']} "
+         f"interleaved rounds; ORT fp32 p50 {f(r['ort_fp32_p50_ms'])} ms)", "",
+         "| variant | p50 ms | x shipped | x ort-fp32 | file / fp32 | output SQNR dB | leftover Q/DQ "
+         "| int8 / QDQ / float kernel time | what changed |",
+         "|---|---:|---:|---:|---:|---:|---:|---|---|"]
+    for name, v in r["quantization"].items():
+        if "error" in v:
+            L.append(f"| {name} | – | – | – | – | – | – | – | {v['doc']}; failed: {v['error']} |")
+            continue
+        split = (f"{v['share_int8_kernels']:.0%} / {v['share_qdq']:.0%} / {v['share_float']:.0%}"
+                 if "share_qdq" in v else "–")
+        L.append(f"| {name} | {f(v.get('p50_ms'))} | {f(v.get('vs_shipped'))} | {f(v.get('vs_ort_fp32'))} "
+                 f"| {v['bytes'] / r['fp32_bytes']:.3f} | {v['sqnr_db']:.1f} | {v.get('leftover_qdq', '–')} "
+                 f"| {split} | {v['doc']} |")
+    if r["session"]:
+        L += ["", "### session options on the shipped int8 model", "",
+              "| option | p50 ms | x runtime default | what |", "|---|---:|---:|---|"]
+        for name, v in r["session"].items():
+            L.append(f"| {name} | {f(v.get('p50_ms'))} | {f(v.get('vs_default'))} | {v['doc']} |")
+    if r["skipped"]:
+        L += [""] + [f"- skipped {s['what']}: {s['reason']}" for s in r["skipped"]]
+    return "\n".join(L) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
