@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from poselectr.checkpoint import load_checkpoint, save_checkpoint
+from poselectr.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from poselectr.config import Config
 from poselectr.evaluate import predict, score
 from poselectr.losses import pose_loss
@@ -128,6 +128,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         torch.set_rng_state(ck["torch_rng"])
         if rank == 0:
             log.info("resumed from %s at epoch %d step %d", last_path, start_epoch, start_step)
+            # a kill after last.pt but before metrics.jsonl of an epoch end left the log short
+            write_metrics(out / "metrics.jsonl", history)
 
     ddp_model = model
     if world > 1:
@@ -226,11 +228,12 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         else:
             stale += 1
         if rank == 0:
-            save_checkpoint(last_path, snapshot(epoch + 1, 0))
+            # best.pt before last.pt: a kill between them redoes this epoch end on --resume; the
+            # other order would leave best.pt without the epoch that last.pt counts as the best
             if improved:
                 save_checkpoint(out / "best.pt", deployable(snapshot(epoch + 1, 0)))
-            with (out / "metrics.jsonl").open("a") as f:
-                f.write(json.dumps(entry) + "\n")
+            save_checkpoint(last_path, snapshot(epoch + 1, 0))
+            write_metrics(out / "metrics.jsonl", history)
             plot_curves(history, out / "curves.png")
             log.info("epoch %d: loss %.4f, val ADD(-S) %.1f%%, %.0f crops/s", epoch + 1,
                      entry["loss"], entry["val_add_or_adds"], entry["crops_per_s"])
@@ -242,6 +245,13 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     if rank == 0 and stopped_early:
         log.info("early stop: validation ADD(-S) did not improve for %d epochs", stale)
     return TrainResult(best, len(history), history, out / "best.pt")
+
+
+def write_metrics(path: Path, history: list[dict]) -> None:
+    """metrics.jsonl, one line per epoch, rewritten whole from the checkpoint's history
+    (atomically), so a killed and resumed run logs each epoch exactly once."""
+    text = "".join(json.dumps(entry) + "\n" for entry in history)
+    atomic_write_bytes(path, lambda f: f.write(text.encode()))
 
 
 def deployable(snapshot: dict) -> dict:
