@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
 
     from export.onnx_export import export_onnx, set_metadata, write_model_atomic
     from export.quantize import read_metadata
-    from poselectr.checkpoint import model_from_checkpoint
+    from poselectr.checkpoint import atomic_write_bytes, model_from_checkpoint
     from poselectr.commands.common import objects_from_checkpoint
     from runtime.errors import PoselectrError
 
@@ -148,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
               f"{len(images)} calibration crops, {len(res.excluded_nodes)} nodes kept float)")
     report["seconds"] = time.perf_counter() - t0
     rep = args.out.with_name(args.out.name.removesuffix(".onnx") + ".export.json")
-    rep.write_text(json.dumps(report, indent=1, default=str))
+    text = json.dumps(report, indent=1, default=str)
+    atomic_write_bytes(rep, lambda f: f.write(text.encode()))  # no half report after a kill
     print(f"report: {rep} ({report['seconds']:.1f} s)")
     return 0
 

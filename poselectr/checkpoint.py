@@ -31,6 +31,9 @@ def atomic_write_bytes(path: Path, write) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            # mkstemp's file is private (0600): give it the mode a plain open() would (the old
+            # file's, else 0666 less the umask), or a service account cannot load the model
+            os.chmod(tmp, _mode_for(path))
             write(f)
             f.flush()
             os.fsync(f.fileno())
@@ -38,6 +41,15 @@ def atomic_write_bytes(path: Path, write) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _mode_for(path: Path) -> int:
+    try:
+        return path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        umask = os.umask(0o022)  # the only way to read it; set back at once
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
