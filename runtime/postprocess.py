@@ -113,7 +113,10 @@ def decode_outputs(
             reason = "model output contains NaN or inf"
         elif degenerate[i]:
             reason = "model output rotation is all zeros"
-        elif not (np.all(np.isfinite(t[i])) and t[i, 2] > 0):
+        elif not np.all(np.isfinite(t[i])):
+            xyz = ", ".join(f"{v:.4g}" for v in t[i])
+            reason = f"decoded translation ({xyz}) m overflows: the model output is out of range"
+        elif not t[i, 2] > 0:
             xyz = ", ".join(f"{v:.4g}" for v in t[i])
             reason = f"decoded translation ({xyz}) m is not in front of the camera"
         valid = not reason
