@@ -215,7 +215,9 @@ def run(args: argparse.Namespace) -> int:
             stack.callback(_close_windows)
         # the summary also after an error or Ctrl-C: the frames so far were measured
         started = time.perf_counter()
-        stack.callback(lambda: pipeline and _summary(pipeline.stats, time.perf_counter() - started))
+        # (not for an error before the first frame: a line of zeros would only bury the error)
+        stack.callback(lambda: pipeline and pipeline.stats.frames
+                       and _summary(pipeline.stats, time.perf_counter() - started))
 
         for frame in source:
             if pipeline is None:
@@ -263,7 +265,12 @@ def run(args: argparse.Namespace) -> int:
             if args.max_frames is not None and pipeline.stats.frames >= args.max_frames:
                 break
         if pipeline is None:
-            raise PoselectrError(f"source {args.source} gave no frames")
+            skipped = getattr(source, "skipped_corrupt", None)
+            why = f" ({len(skipped)} image(s) could not be decoded)" if skipped else ""
+            raise PoselectrError(
+                f"source {args.source} gave no frames{why}; check that it holds images or video "
+                "that OpenCV can decode"
+            )
     return 0
 
 

@@ -18,6 +18,7 @@ resolution, while K does.
 from __future__ import annotations
 
 import json
+import numbers
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +76,9 @@ class CameraIntrinsics:
                 f"{dist.size} distortion coefficients; OpenCV takes {DIST_LENGTHS[1:]} "
                 "(k1, k2, p1, p2[, k3, ...])"
             )
+        for name, v in (("width", self.width), ("height", self.height)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not np.isfinite(v):
+                raise IntrinsicsError(f"image {name} must be a number of pixels, got {v!r}")
         if int(self.width) != self.width or int(self.height) != self.height:
             raise IntrinsicsError(f"image size must be whole pixels, got {self.width}x{self.height}")
         if not (int(self.width) > 0 and int(self.height) > 0):
@@ -208,15 +212,20 @@ def load_opencv(path: str | Path) -> CameraIntrinsics:
 
     path = Path(path)
     _read_text(path)
+    layout = ("an OpenCV calibration file is YAML/XML/JSON with camera_matrix, image_width and "
+              "image_height, as `poselectr calibrate` writes it")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         opened = fs.isOpened()
     except (cv2.error, SystemError) as e:
-        raise IntrinsicsError(f"{path}: OpenCV cannot parse it: {str(e).strip()}") from None
+        raise IntrinsicsError(f"{path}: OpenCV cannot parse it ({_cv_detail(e)}); {layout}") from None
     if not opened:
-        raise IntrinsicsError(f"{path}: OpenCV cannot open it as a FileStorage file")
+        raise IntrinsicsError(f"{path}: OpenCV cannot open it as a FileStorage file; {layout}")
     try:
-        K = fs.getNode("camera_matrix").mat()
+        try:
+            K = fs.getNode("camera_matrix").mat()
+        except cv2.error as e:  # e.g. a top level that is not a mapping
+            raise IntrinsicsError(f"{path}: unexpected layout ({_cv_detail(e)}); {layout}") from None
         if K is None:
             raise IntrinsicsError(f"{path}: no 'camera_matrix' matrix")
         d_node = fs.getNode("distortion_coefficients")
@@ -235,6 +244,15 @@ def load_opencv(path: str | Path) -> CameraIntrinsics:
         return CameraIntrinsics(K=K, dist=dist, width=size[0], height=size[1])
     except IntrinsicsError as e:
         raise IntrinsicsError(f"{path}: {e}") from None
+
+
+def _cv_detail(e: Exception) -> str:
+    """OpenCV's message without its source-file prefix (the binding wraps some in SystemError)."""
+    if isinstance(e, SystemError) and (e.__cause__ or e.__context__):
+        e = e.__cause__ or e.__context__
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    m = re.search(r"error: \(-?\d+:[^)]*\) (.*)", text)
+    return m.group(1).strip() if m else text
 
 
 def save_opencv(intrinsics: CameraIntrinsics, path: str | Path) -> None:
@@ -449,7 +467,10 @@ def load_bop(
             raise IntrinsicsError(f"{path}: no entry for image {image_id}")
         entry = entries[str(image_id)]
     else:
-        Ks = {tuple(v["cam_K"]) for v in entries.values()}
+        try:
+            Ks = {tuple(np.asarray(v["cam_K"], dtype=np.float64).reshape(-1)) for v in entries.values()}
+        except (TypeError, ValueError) as e:
+            raise IntrinsicsError(f"{path}: cam_K must be 9 numbers: {e}") from None
         if len(Ks) > 1:
             raise IntrinsicsError(
                 f"{path}: its {len(entries)} images use {len(Ks)} different camera matrices; "

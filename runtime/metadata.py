@@ -80,10 +80,14 @@ class ModelMetadata:
 
     @staticmethod
     def from_json(text: str) -> "ModelMetadata":
+        redo = "re-export the model with `poselectr export`"
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:
-            raise MetadataError(f"poselectr metadata is not valid JSON: {e}") from None
+            raise MetadataError(f"poselectr metadata is not valid JSON: {e}; {redo}") from None
+        if not isinstance(d, dict):
+            raise MetadataError(f"poselectr metadata must be a JSON object, got a "
+                                f"{type(d).__name__}; {redo}")
         version = d.get("schema_version")
         if version != SCHEMA_VERSION:
             raise MetadataError(
@@ -106,5 +110,9 @@ class ModelMetadata:
             for key in ("mean", "std"):
                 d[key] = tuple(d[key])
             return ModelMetadata(objects=objects, **d)
-        except (KeyError, TypeError) as e:
-            raise MetadataError(f"poselectr metadata is incomplete or malformed: {e}") from None
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            # int("x"), float("big"), a string where a list belongs...: all mean the same thing
+            what = f"missing {e}" if isinstance(e, KeyError) else str(e)
+            raise MetadataError(
+                f"poselectr metadata is incomplete or malformed ({what}); {redo}"
+            ) from None

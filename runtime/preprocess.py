@@ -81,16 +81,26 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
             _warned_uint16 = True
         return cv2.convertScaleAbs(image, alpha=255.0 / 65535.0)
     if image.dtype in (np.float32, np.float64):
-        if not np.all(np.isfinite(image)):
-            raise FrameError("frame contains NaN or inf")
+        # min and max propagate NaN and show inf, so no frame-sized temporaries are needed:
+        # a 48 MP float64 frame took 2.3 GB more memory through isfinite/rint/astype
         lo, hi = float(image.min()), float(image.max())
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            raise FrameError("frame contains NaN or inf; pass finite values in [0, 1]")
         if lo < 0.0 or hi > 1.0:
             raise FrameError(
                 f"float frames must lie in [0, 1], this one spans [{lo:.4g}, {hi:.4g}]; "
                 "pass uint8 images, or scale to [0, 1]"
             )
-        return np.rint(image * 255.0).astype(np.uint8)
+        # x * 255 rounded (half to even), a band of rows at a time: temporaries stay ~32 MB
+        out = np.empty(image.shape, np.uint8)
+        rows = max(1, (1 << 22) // max(1, image[0].size))
+        for r in range(0, image.shape[0], rows):
+            out[r : r + rows] = np.rint(image[r : r + rows] * 255.0)
+        return out
     raise FrameError(f"frame dtype {image.dtype} is not supported (uint8, uint16, float32/64 in [0, 1])")
+
+
+_REMAP_LIMIT = 32767  # cv2.remap: frame sides must stay below SHRT_MAX
 
 
 class Undistorter:
@@ -115,6 +125,12 @@ class Undistorter:
             cam = self.intrinsics.scaled_to(w, h)
             maps = None
             if cam.has_distortion:
+                if max(w, h) >= _REMAP_LIMIT:
+                    raise FrameError(
+                        f"frame is {w}x{h}: OpenCV cannot undistort frames with a side of "
+                        f"{_REMAP_LIMIT} px or more; downscale the frames, or pass --no-undistort "
+                        "(undistort=False) if they are already rectified"
+                    )
                 # fixed-point maps remap about twice as fast as float ones, to 1/32 px
                 maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)
             entry = self._maps[(w, h)] = (cam, maps)

@@ -171,7 +171,10 @@ class PoseSession:
             raise MetadataError(f"{self.path}: {e}") from None
         problems = _metadata_problems(meta)
         if problems:
-            raise MetadataError(f"{self.path}: invalid poselectr metadata: {'; '.join(problems)}")
+            raise MetadataError(
+                f"{self.path}: invalid poselectr metadata: {'; '.join(problems)}; re-export the "
+                "model with `poselectr export`"
+            )
         return meta
 
     def _check_io(self) -> int | None:
