@@ -59,8 +59,18 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except PoselectrError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
+
+
+def _one_line(e: PoselectrError) -> str:
+    """The message; for an error raised in a DataLoader worker, torch re-raises it in the main
+    process with the worker's traceback in the message: keep only the original message."""
+    text = str(e)
+    if "\nOriginal Traceback" in text:
+        last = text.strip().splitlines()[-1]  # "runtime.errors.PoselectrError: <message>"
+        text = last.split(": ", 1)[1] if ": " in last else last
+    return text
 
 
 if __name__ == "__main__":
