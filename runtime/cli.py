@@ -205,9 +205,15 @@ def run(args: argparse.Namespace) -> int:
         )
         out = None
         if args.json_out:
-            out = sys.stdout if json_to_stdout else stack.enter_context(
-                open(args.json_out, "w", encoding="utf-8")
-            )
+            try:
+                out = sys.stdout if json_to_stdout else stack.enter_context(
+                    open(args.json_out, "w", encoding="utf-8")
+                )
+            except OSError as e:
+                raise PoselectrError(
+                    f"--json-out: cannot write {args.json_out} ({e.strerror}); pass a file in an "
+                    "existing folder, or '-' for stdout"
+                ) from None
         video = _VideoSink(args.save_video, source.fps) if args.save_video else None
         if video is not None:
             stack.callback(video.close)

@@ -215,6 +215,22 @@ def test_intrinsics_of_another_resolution_are_scaled(rig, capsys, scale):
         np.testing.assert_allclose(p["R"], rig["R"], atol=1e-6)
 
 
+# --- outputs ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("flag, value, phrases", [
+    ("--json-out", "{tmp}/no/such/folder/p.jsonl", ["--json-out: cannot write", "existing folder"]),
+    ("--json-out", "{tmp}", ["--json-out: cannot write", "Is a directory"]),
+    ("--rerun", "save:{tmp}/no/such/folder/r.rrd", ["folder", "does not exist"]),
+    ("--rerun", "record", ["rerun mode 'record' is not one of"]),
+    ("--boxes", "{tmp}/boxes.json", ["boxes file", "does not exist"]),
+])
+def test_unusable_outputs_and_options_are_one_line(rig, capsys, flag, value, phrases):
+    rc, err, _ = run_cli(capsys, "--model", str(rig["model"]), "--source", str(rig["frames"]),
+                         "--intrinsics", str(rig["cam"]), *([] if flag == "--boxes" else ["--box", BOX_ARG]),
+                         flag, value.format(tmp=rig["tmp"]), "-q")
+    assert_one_line_error(rc, err, *phrases)
+
+
 # --- sources ----------------------------------------------------------------------------------
 
 def test_camera_that_does_not_exist(rig, capsys):
