@@ -2,9 +2,12 @@
 
 Only Conv, MatMul and Gemm are quantized: they carry nearly all the MACs, and everything else
 (sparsemax's TopK/CumSum/ReduceMax, LayerNorm, softmax, the Legendre propagation's reshapes)
-stays float. The pose head is excluded by default: its 12 outputs mix rotation entries in
-[-1, 1] with translation codes on other scales, and one per-tensor activation scale across them
-costs far more accuracy than the head's few MACs are worth (measured: docs/RESULTS.md).
+stays float. The pose head's last Gemm stays float by default: its 12 outputs mix rotation
+entries in [-1, 1] with translation codes on other scales under one activation scale.
+Measured on the trained edge model (800 held-out crops, docs/RESULTS.md): everything quantized
+0.0 points ADD(-S) and 4.7 mm mean ADD drift; head MLP quantized with the last Gemm float +0.1
+points and 3.5 mm, at 0.27x the fp32 file; the whole head float -0.1 points and 3.3 mm but
+0.38x the file. So the default keeps just that last layer float.
 Activations uint8 with int8 weights (u8s8) is the combination that ran fastest on this CPU
 (s8s8 and the QOperator format both ran slower or drifted more: ../shared/DESIGN.md).
 """
@@ -24,7 +27,7 @@ from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, ModelMetad
 
 METHODS = ("minmax", "percentile", "entropy")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
-DEFAULT_FLOAT_SCOPES = ("/head/",)
+DEFAULT_FLOAT_SCOPES = ("/head/out/",)
 
 
 @dataclass
@@ -65,7 +68,7 @@ def quantizable_nodes(model_path: str | Path) -> list[str]:
 
 
 def default_float_nodes(model_path: str | Path) -> list[str]:
-    """Nodes kept float by default: the pose head (see module doc)."""
+    """Nodes kept float by default: the pose head's output layer (see module doc)."""
     return [n for n in quantizable_nodes(model_path) if any(s in n for s in DEFAULT_FLOAT_SCOPES)]
 
 
@@ -105,23 +108,45 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
     extra = {"ActivationSymmetric": False, "WeightSymmetric": True}
     if method == "percentile":
         extra["CalibPercentile"] = percentile
-    if method == "entropy":
-        # ORT's default 128 bins make Entropy degenerate to MinMax; 2048 is TensorRT's choice.
-        extra["CalibNumBins"] = 2048
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
         q = Path(tmp) / "q.onnx"
+        cache = None
+        if method == "entropy":
+            cache = Path(tmp) / "ranges.json"
+            _entropy_ranges(pre, Path(tmp), images, obj_index, cache)
         quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
                         quant_format=QuantFormat.QDQ, op_types_to_quantize=list(QUANTIZED_OPS),
                         per_channel=True, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
-                        calibrate_method=calib, extra_options=extra)
+                        calibrate_method=calib, extra_options=extra,
+                        calibration_cache_path=cache)
         proto = onnx.load(str(q))
     set_metadata(proto, _with_precision(meta, "int8"))
     write_model_atomic(proto, out_path)
     quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")
     return QuantizeResult(Path(out_path), method, exclude, quantized)
+
+
+def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.ndarray,
+                    cache: Path, num_bins: int = 2048, num_quantized_bins: int = 128) -> None:
+    """Entropy (KL) ranges with a real histogram, written as ORT's calibration cache.
+
+    quantize_static does not pass the histogram sizes through, and its Entropy default (128
+    bins into 128 quantized bins) leaves KL nothing to choose: the ranges equal MinMax's. 2048
+    bins into 128 is TensorRT's setting.
+    """
+    from onnxruntime.quantization.calibrate import (CalibrationMethod, create_calibrator,
+                                                    save_tensors_data)
+
+    calibrator = create_calibrator(
+        model, list(QUANTIZED_OPS), augmented_model_path=str(tmp / "augmented.onnx"),
+        calibrate_method=CalibrationMethod.Entropy,
+        extra_options={"symmetric": False, "num_bins": num_bins,
+                       "num_quantized_bins": num_quantized_bins})
+    calibrator.collect_data(ArrayReader(images, obj_index))
+    save_tensors_data(calibrator.compute_data(), cache)
 
 
 def read_metadata(path: str | Path) -> ModelMetadata:

@@ -85,15 +85,17 @@ def test_interrupted_write_leaves_no_partial_model(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_int8_quantizes_convs_keeps_head_float_and_checks_calibration(exported, tmp_path):
+def test_int8_quantizes_convs_keeps_head_output_float_and_checks_calibration(exported, tmp_path):
     model, meta, path, _ = exported
     rng = np.random.default_rng(0)
     imgs = rng.normal(size=(8, 3, 64, 64)).astype(np.float32)
     res = quantize_int8(path, tmp_path / "m.int8.onnx", imgs, np.zeros(8, np.int64))
     proto = onnx.load(str(res.path))
     q_inputs = {i for n in proto.graph.node if n.op_type == "DequantizeLinear" for i in n.output}
-    head = [n for n in proto.graph.node if n.name.startswith("/head/") and n.op_type == "Gemm"]
-    assert head and not any(set(n.input) & q_inputs for n in head)
+    out = [n for n in proto.graph.node if n.name.startswith("/head/out/") and n.op_type == "Gemm"]
+    assert out and not any(set(n.input) & q_inputs for n in out)
+    mlp = [n for n in proto.graph.node if n.name.startswith("/head/mlp") and n.op_type == "Gemm"]
+    assert mlp and all(set(n.input) & q_inputs for n in mlp)
     convs = [n for n in proto.graph.node if n.op_type == "Conv"]
     assert convs and all(set(n.input) & q_inputs for n in convs)
     assert read_metadata(res.path).precision == "int8"
