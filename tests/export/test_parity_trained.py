@@ -1,0 +1,44 @@
+"""The parity suite on the shipped, trained edge model: the gates users run before they ship.
+
+fp32 ONNX must drift by numerical noise only; int8 may lose at most 1 ADD(-S) point. If the int8
+gate is not met, this test fails: it is never skipped.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from poselectr.cli import main
+
+ASSETS = Path(__file__).resolve().parents[2] / "poselectr" / "assets"
+
+
+@pytest.fixture(scope="module")
+def heldout(tmp_path_factory):
+    """Held-out scenes of all built-in objects (a seed the training data never used)."""
+    from poselectr.data.objects import builtin_objects
+    from poselectr.data.synth import SplitSpec, SynthConfig, generate
+
+    root = tmp_path_factory.mktemp("heldout")
+    cfg = SynthConfig(splits=(SplitSpec("test", 60, 3),), images_per_scene=60, seed=2027)
+    generate(root, builtin_objects(), cfg, workers=1, progress=False)
+    return root
+
+
+@pytest.mark.slow
+def test_shipped_model_passes_parity_gates(heldout, tmp_path):
+    out = tmp_path / "parity"
+    rc = main(["parity", "--checkpoint", str(ASSETS / "edge.pt"), "--onnx", str(ASSETS / "edge.onnx"),
+               "--int8", str(ASSETS / "edge.int8.onnx"), "--data", str(heldout), "--split", "test",
+               "--max-add-drop", "1.0", "--max-drift-mm", "0.01", "--out", str(out)])
+    report = json.loads(out.with_suffix(".json").read_text())
+    b = report["backends"]
+    fp32 = b["onnx_fp32"]["drift"]["all"]
+    int8 = b["onnx_int8:edge.int8.onnx"]
+    assert fp32["add_mm_max"] < 0.01, fp32
+    assert int8["accuracy_change"] >= -1.0, int8["accuracy_change"]
+    assert rc == 0 and report["passed"]
+    # The shipped model is a trained one (13.9% on the benchmark test split, docs/RESULTS.md):
+    # an untrained one scores ~0 here.
+    assert b["pytorch"]["mean_accuracy"] >= 5.0, b["pytorch"]["mean_accuracy"]
