@@ -1,0 +1,43 @@
+"""The accuracy-aware loop falls nodes back to float until the drop is within budget."""
+
+import numpy as np
+import onnx
+import torch
+
+from export.accuracy_aware import quantize_with_accuracy_control
+from export.onnx_export import export_onnx
+from poselectr.config import make_config
+from poselectr.models import build_model
+from runtime.metadata import ModelMetadata, ObjectInfo
+
+
+def _float_convs(path):
+    proto = onnx.load(str(path))
+    dq = {o for n in proto.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    return sum(1 for n in proto.graph.node if n.op_type == "Conv" and not set(n.input) & dq)
+
+
+def test_falls_back_worst_nodes_until_within_budget(tmp_path):
+    cfg = make_config("edge", input_size=64, dim=32, heads=2, head_hidden=32)
+    torch.manual_seed(0)
+    meta = ModelMetadata(input_size=64, objects=(ObjectInfo(1, "a", 0.1, False, (0,) * 3, (1,) * 3),))
+    fp32 = tmp_path / "m.onnx"
+    export_onnx(build_model(cfg.model).eval(), meta, fp32)
+    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+
+    # A stand-in metric: every conv left quantized beyond the first 10 costs one point. The
+    # loop must keep falling back until 10 or fewer remain quantized.
+    n_convs = sum(1 for n in onnx.load(str(fp32)).graph.node if n.op_type == "Conv")
+
+    def evaluate(path):
+        if path == fp32:
+            return 50.0
+        return 50.0 - max(0, n_convs - _float_convs(path) - 10)
+
+    res = quantize_with_accuracy_control(fp32, tmp_path / "m.int8.onnx", imgs,
+                                         np.zeros(8, np.int64), evaluate, max_drop=0.0, step=3,
+                                         max_trials=20)
+    assert res.drop <= 0.0
+    assert len(res.fell_back) >= n_convs - 10 and len(res.trials) >= 2
+    assert _float_convs(tmp_path / "m.int8.onnx") >= n_convs - 10
+    assert res.trials[0]["accuracy"] < 50.0  # the first, fully quantized attempt was over budget
