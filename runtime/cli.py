@@ -206,8 +206,9 @@ def run(args: argparse.Namespace) -> int:
         out = None
         if args.json_out:
             try:
+                # line-buffered: a run that is killed leaves whole lines, and `tail -f` sees each
                 out = sys.stdout if json_to_stdout else stack.enter_context(
-                    open(args.json_out, "w", encoding="utf-8")
+                    open(args.json_out, "w", encoding="utf-8", buffering=1)
                 )
             except OSError as e:
                 raise PoselectrError(

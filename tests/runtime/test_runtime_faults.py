@@ -231,6 +231,43 @@ def test_unusable_outputs_and_options_are_one_line(rig, capsys, flag, value, phr
     assert_one_line_error(rc, err, *phrases)
 
 
+def test_killed_run_leaves_whole_json_lines(rig):
+    """SIGKILL `poselectr run` mid-stream: the JSON lines written so far are whole records."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    frames = rig["tmp"] / "many"
+    frames.mkdir()
+    png = cv2.imencode(".png", np.full((480, 640, 3), 60, np.uint8))[1].tobytes()
+    for i in range(200):
+        (frames / f"{i:04d}.png").write_bytes(png)
+    out = rig["tmp"] / "p.jsonl"
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "poselectr.cli", "run", "--model", str(rig["model"]), "--source",
+         str(frames), "--intrinsics", str(rig["cam"]), "--box", BOX_ARG, "--json-out", str(out),
+         "-q"], cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONPATH": str(repo)})
+    try:
+        t0 = time.monotonic()
+        # past two 8 KiB buffers' worth (a block-buffered file would end mid-line by now)
+        while not (out.exists() and out.stat().st_size > 20_000):
+            assert proc.poll() is None and time.monotonic() - t0 < 120
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    text = out.read_text()
+    assert text.endswith("\n")
+    records = [json.loads(line) for line in text.splitlines()]
+    assert 10 < len(records) < 200
+    assert [r["frame"] for r in records] == list(range(len(records)))
+
+
 # --- sources ----------------------------------------------------------------------------------
 
 def test_camera_that_does_not_exist(rig, capsys):
@@ -349,6 +386,36 @@ def test_camera_that_stalls_or_disconnects_mid_stream(rig, capsys, monkeypatch, 
     records = [json.loads(line) for line in out.read_text().splitlines()]  # whole lines only
     assert 1 <= len(records) <= 4 and all(r["poses"][0]["valid"] for r in records)
     assert any(f"{len(records)} frames" in line for line in err)  # the summary of what ran
+
+
+def test_json_lines_reach_the_file_as_frames_are_done(rig, capsys, monkeypatch, release):
+    """While a live source waits for its next frame, the poses of the frames done are already in
+    the file, whole (a watchdog that kills the run, or `tail -f`, sees every finished frame)."""
+    monkeypatch.setattr("runtime.sources.open_source", lambda spec, **kw: CaptureSource(
+        lambda: _Capture(3, "stall", release), "camera 7", live=True, read_timeout=20.0,
+        reconnects=0))
+    out = rig["tmp"] / "p.jsonl"
+    result = {}
+
+    def run():
+        try:
+            result["rc"] = main(["run", "--model", str(rig["model"]), "--source", "7",
+                                 "--intrinsics", str(rig["cam"]), "--box", BOX_ARG, "--json-out",
+                                 str(out), "-q"])
+        except BaseException as e:  # noqa: BLE001 - reported below
+            result["error"] = e
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    t0 = time.monotonic()
+    while not (out.exists() and out.read_text().count("\n") == 3):
+        assert thread.is_alive() and time.monotonic() - t0 < 15, result
+        time.sleep(0.02)
+    assert thread.is_alive()  # still waiting for frame 3
+    assert [json.loads(line)["frame"] for line in out.read_text().splitlines()] == [0, 1, 2]
+    release.set()  # the camera answers (with nothing): the run ends
+    thread.join(timeout=30)
+    assert result.get("rc") == 2, result
 
 
 def test_camera_that_drops_out_and_comes_back(rig, capsys, monkeypatch, release):
