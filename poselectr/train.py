@@ -142,6 +142,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     loader = DataLoader(train_set, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
                         num_workers=tc.num_workers, persistent_workers=False,
                         worker_init_fn=worker_init_fn,
+                        # spawn, not fork: a worker forked from a process whose OpenCV thread
+                        # pool has run deadlocks in its first cv2 call (seen under pytest).
+                        multiprocessing_context="spawn" if tc.num_workers else None,
                         prefetch_factor=4 if tc.num_workers else None)
     steps_per_epoch = len(sampler.order()) // tc.batch_size
     if tc.max_steps_per_epoch:
