@@ -2,7 +2,8 @@
 
     python benchmarks/soak.py [--frames 10000] [--model M.onnx] [--warmup 500]
         [--max-growth-mb 50] [--max-fps 10] [--jpeg-quality 75] [--rrd FILE.rrd]
-        [--sample-every 100] [--threads 2] [--seed 0] [--json OUT.json]
+        [--sample-every 100] [--threads 2] [--seed 0] [--json OUT.json] [--flush-tick S]
+        [--no-rerun]
 
 Frames come from `SyntheticSource` (a rendered moving scene with ground truth, 640x480), the
 boxes from its visible pixels, the poses from `PosePipeline` on an exported model, and every
@@ -162,7 +163,7 @@ def soak(args: argparse.Namespace) -> tuple[Verdict, dict]:
         rrd = Path(args.rrd) if args.rrd else Path(tmp) / "soak.rrd"
         logger = None if args.no_rerun else RerunLogger(
             f"save:{rrd}", app_id="poselectr-soak", max_fps=args.max_fps,
-            jpeg_quality=args.jpeg_quality)
+            jpeg_quality=args.jpeg_quality, flush_tick_s=args.flush_tick)
         if args.inject_leak_kb:
             print(f"(self-test of the gate: keeping {args.inject_leak_kb} KB per frame alive)")
         leak: list[bytes] = []
@@ -216,7 +217,7 @@ def soak(args: argparse.Namespace) -> tuple[Verdict, dict]:
         "render_ms": 1e3 * render_s / max(stats.frames, 1),
         "rerun_ms": 1e3 * log_s / max(stats.frames, 1),
         **{f"{s}_ms": stats.mean(s) for s in ("preprocess", "inference", "postprocess")},
-        "rrd_mb": rrd_mb, "no_rerun": args.no_rerun, "max_fps": args.max_fps, "jpeg_quality": args.jpeg_quality,
+        "rrd_mb": rrd_mb, "no_rerun": args.no_rerun, "flush_tick_s": args.flush_tick, "max_fps": args.max_fps, "jpeg_quality": args.jpeg_quality,
         "samples": samples,
     }
     return verdict, info
@@ -261,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="write the figures and samples as JSON")
     p.add_argument("--inject-leak-kb", type=int, default=0, help=argparse.SUPPRESS)  # gate self-test
     p.add_argument("--no-rerun", action="store_true", help="log nothing (to tell growth apart)")
+    p.add_argument("--flush-tick", type=float, default=None, metavar="S",
+                   help="Rerun batching tick [s] (default: RerunLogger's, 2 s when saving)")
     p.add_argument("--export-to", help=argparse.SUPPRESS)  # the child that exports the model
     p.add_argument("-q", "--quiet", action="store_true")
     args = p.parse_args(argv)

@@ -61,6 +61,16 @@ TRACK_COLOURS: dict[str, tuple[int, int, int]] = {
 _EXTRA_COLOURS = ((26, 188, 156), (230, 126, 34), (236, 64, 122), (149, 165, 166), (0, 184, 212))
 AXIS_COLOURS_RGB = ((255, 0, 0), (0, 255, 0), (0, 0, 255))
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+# The SDK cuts a chunk per entity per flush tick (rerun's default 0.2 s), and a saving process
+# grew with the chunks sent: ~0.6 MB/s at 0.2 s with the ~40 entities a frame logs here, ~0.1
+# MB/s at 2 s (docs/RELIABILITY.md). A file has no viewer waiting, so saving batches for longer.
+SAVE_FLUSH_TICK_S = 2.0
+# Saving also drains the SDK's queue every flush tick, waiting for the file to have the data: the
+# queue between the logging calls and the file writer is unbounded, and on a starved CPU (other
+# work on the same cores) it grew by 60 MB per 1000 frames. Waiting is the backpressure that
+# bounds it; a file has no viewer to keep up with. A drain that takes longer than this is left
+# to finish in the background (the next one tries again) rather than stalling the pipeline.
+SAVE_DRAIN_TIMEOUT_S = 5.0
 
 
 class RerunModeError(PoselectrError, ValueError):
@@ -146,6 +156,9 @@ class RerunLogger:
         recording_id: id of the recording (default: a fresh random one).
         spawn_memory_limit: memory the spawned viewer may use before it drops the oldest data.
         blueprint: send a default layout (frame, 3D scene, metric plots).
+        flush_tick_s: [s] how long the SDK batches rows before sending a chunk; None: rerun's
+            default (0.2 s) for live viewers, `SAVE_FLUSH_TICK_S` when saving to a file. When
+            saving, the logger also waits for the file every `flush_tick_s` (bounded memory).
 
     Raises:
         RerunModeError: malformed `mode`, or a save path whose folder does not exist. (With
@@ -163,6 +176,7 @@ class RerunLogger:
         recording_id: str | None = None,
         spawn_memory_limit: str = "75%",
         blueprint: bool = True,
+        flush_tick_s: float | None = None,
     ) -> None:
         import rerun as rr
 
@@ -175,9 +189,12 @@ class RerunLogger:
         self.max_fps = max_fps
         self.jpeg_quality = None if jpeg_quality is None else int(jpeg_quality)
         self._rr = rr
+        if flush_tick_s is None and kind == "save":
+            flush_tick_s = SAVE_FLUSH_TICK_S
+        batcher = None if flush_tick_s is None else rr.ChunkBatcherConfig(flush_tick=flush_tick_s)
         self.rec = rr.RecordingStream(
             app_id, recording_id=recording_id or str(uuid.uuid4()), make_default=False,
-            make_thread_default=False,
+            make_thread_default=False, batcher_config=batcher,
         )
         bp = self._blueprint() if blueprint else None
         if kind == "save":
@@ -204,6 +221,9 @@ class RerunLogger:
         # without it a lost object's last pose would stay on screen (Rerun shows latest-at).
         self._live3d: dict[str, set[str]] = {}
         self._live2d: dict[str, set[str]] = {}
+        self._drain_every_s = flush_tick_s if kind == "save" else None
+        self._last_drain = time.perf_counter()
+        self.drain_timeouts = 0
         self.closed = False
 
     @staticmethod
@@ -305,6 +325,9 @@ class RerunLogger:
                 self.rec.log("metrics/fps", self._rr.Scalars(self._fps))
         self._last_frame_time = now
         self._frame = frame_index
+        if self._drain_every_s is not None and now - self._last_drain >= self._drain_every_s:
+            self._drain()
+            self._last_drain = time.perf_counter()
         if self.max_fps is None or now - self._last_image_time >= 1.0 / self.max_fps:
             self._image_this_frame = True
             self._last_image_time = now
@@ -411,6 +434,13 @@ class RerunLogger:
             obj = find_object(lookup, pose)
             out[name] = 1000.0 * corner_add(obj, pose.R, t, g.R, g.t)
         return out
+
+    def _drain(self) -> None:
+        """Wait until what was logged so far is in the file (see SAVE_DRAIN_TIMEOUT_S)."""
+        try:
+            self.rec.flush(timeout_sec=SAVE_DRAIN_TIMEOUT_S)
+        except Exception:  # rerun's timeout error has no public class; close() flushes in full
+            self.drain_timeouts += 1
 
     # --- lifetime -------------------------------------------------------------------------------
 

@@ -69,3 +69,24 @@ def test_a_failing_verdict_is_the_exit_code(soak, monkeypatch, capsys):
     assert soak.main(["--frames", "300"]) == 1
     assert "FAIL: memory grows" in capsys.readouterr().out
     assert soak.main(["--frames", "0"]) == 2
+
+
+def test_saving_batches_chunks_for_seconds(tmp_path, monkeypatch):
+    """The process saving a recording grew with every chunk the SDK cut (one per entity per
+    0.2 s tick, rerun's default): saving batches for 2 s unless told otherwise."""
+    import rerun as rr
+
+    from viz import rerun_log
+
+    seen = []
+    real = rr.RecordingStream
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("batcher_config"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(rr, "RecordingStream", spy)
+    rerun_log.RerunLogger(f"save:{tmp_path / 'a.rrd'}").close()
+    rerun_log.RerunLogger(f"save:{tmp_path / 'b.rrd'}", flush_tick_s=0.5).close()
+    assert [c.flush_tick.total_seconds() for c in seen] == [rerun_log.SAVE_FLUSH_TICK_S, 0.5]
+    assert rerun_log.SAVE_FLUSH_TICK_S >= 1.0

@@ -237,3 +237,50 @@ def test_modes_and_errors(tmp_path: Path) -> None:
     with RerunLogger(f"save:{tmp_path / 'b.rrd'}") as log:
         with pytest.raises(ValueError, match="object id 77"):
             log.log_frame(0, _image(0), K, [_Pose(77, "ghost", np.eye(3), np.ones(3))], OBJECTS)
+
+
+def test_saving_has_the_frames_on_disk_every_flush_tick(tmp_path: Path) -> None:
+    """A killed saving run keeps what it logged up to the last tick, not only at close."""
+    import time
+
+    path = tmp_path / "live.rrd"
+    log = RerunLogger(f"save:{path}", flush_tick_s=0.05, blueprint=False)
+    try:
+        for i in range(4):
+            log.log_frame(i, _image(i), K, _estimate(i, 0.0), OBJECTS, track="onnx_int8")
+            time.sleep(0.08)
+        log.log_frame(4, _image(4), K, _estimate(4, 0.0), OBJECTS, track="onnx_int8")
+        # Read the file while the logger is still open: frames 0..3 must be in it already.
+        store = RrdReader(path).stream().collect()
+        on_disk = sorted(_column(store, "/world/camera/onnx_int8/can", "Transform3D:translation"))
+        assert on_disk[:4] == [0, 1, 2, 3]
+    finally:
+        log.close()
+
+
+def test_saving_waits_for_the_file_each_tick_and_survives_a_slow_one(tmp_path: Path) -> None:
+    """The backpressure that bounds memory on a starved CPU: a bounded wait per tick; a wait
+    that times out is counted and logging goes on (close() still flushes everything)."""
+    import time
+
+    path = tmp_path / "drain.rrd"
+    log = RerunLogger(f"save:{path}", flush_tick_s=0.05, blueprint=False)
+    real, waits = log.rec.flush, []
+
+    def flush(*, timeout_sec: float = 1e38) -> None:
+        waits.append(timeout_sec)
+        if len(waits) == 1:
+            raise RuntimeError("flush timeout")  # what rerun raises when the sink is behind
+        real(timeout_sec=timeout_sec)
+
+    log.rec.flush = flush
+    for i in range(5):
+        log.log_frame(i, _image(i), K, _estimate(i, 0.0), OBJECTS, track="onnx_int8")
+        time.sleep(0.06)
+    assert len(waits) >= 3 and all(w < 60 for w in waits)  # bounded, once per tick
+    assert log.drain_timeouts == 1
+    log.close()
+    store = RrdReader(path).stream().collect()
+    assert sorted(_column(store, "/world/camera/onnx_int8/can", "Transform3D:translation")) == [
+        0, 1, 2, 3, 4]
+
