@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 # ops with QDQ-aware kernels or pass-through handling in ORT, for the "more ops" variant
-MORE_OPS = ["Relu", "Add", "MaxPool", "Concat", "Transpose", "Reshape", "Squeeze", "Unsqueeze",
+MORE_OPS = ["Add", "MaxPool", "Concat", "Transpose", "Reshape", "Squeeze", "Unsqueeze",
             "Gather", "Split"]
 
 
@@ -50,7 +50,8 @@ def graph_nodes(fp32: Path) -> dict[str, list[str]]:
     }
 
 
-def quantize_variant(fp32: Path, out: Path, images, obj_index, *, op_types=("Conv", "MatMul", "Gemm"),
+def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
+                     op_types=("Conv", "MatMul", "Gemm", "Relu"),
                      exclude: list[str] | None = None, per_channel: bool = True,
                      extra: dict | None = None, activation: str = "QUInt8") -> Path:
     """export/quantize.py's recipe (QDQ, MinMax, u8 activations, s8 per-channel weights, pose
@@ -82,40 +83,41 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *, op_types=("Con
 
 
 def variants(fp32: Path) -> dict[str, dict]:
-    """name -> {"doc": what changed, "kwargs": quantize_variant options} (None: the shipped one)."""
+    """name -> {"doc": what changed, "kwargs": quantize_variant options} (None: the shipped one).
+
+    Every variant starts from export/quantize.py's own defaults (its float nodes:
+    `default_float_nodes`) and changes one thing, or, for "combined", the ones that helped.
+    """
     from onnxruntime.quantization import QuantType
 
+    from export.quantize import OP_TYPES_TO_QUANTIZE, QUANTIZED_OPS, default_float_nodes
+
     g = graph_nodes(fp32)
-    base_ops = ["Conv", "MatMul", "Gemm"]
-    relu = base_ops + ["Relu"]
+    shipped_float = default_float_nodes(fp32)
+    ops = list(OP_TYPES_TO_QUANTIZE)  # the shipped op types: Conv/MatMul/Gemm and Relu
     per_tensor_legendre = {w: [{"quant_type": QuantType.QInt8, "symmetric": True}]
                            for w in g["legendre_weights"]}
     return {
-        "shipped": {"doc": "export/quantize.py as it is", "kwargs": None},
-        "relu": {"doc": "+ Relu in op_types_to_quantize (the quantizer folds Relu into the conv's "
-                        "output scale instead of requantizing DQ->Q after it)",
-                 "kwargs": {"op_types": relu}},
-        "relu+legendre-float": {"doc": "relu, and the Legendre propagation MatMuls left float "
-                                       "(ORT cannot fuse them: per-channel along the reduction axis)",
-                                "kwargs": {"op_types": relu, "exclude": g["head"] + g["legendre"]}},
-        "relu+legendre-per-tensor": {"doc": "relu, the Legendre basis quantized per tensor so the "
-                                            "MatMul fuses to QLinearMatMul",
-                                     "kwargs": {"op_types": relu,
-                                                "extra": {"TensorQuantOverrides": per_tensor_legendre}}},
-        "relu+head-hidden-int8": {"doc": "relu, and the head's two hidden Gemms int8 (its output "
-                                         "Gemm stays float)",
-                                  "kwargs": {"op_types": relu, "exclude": g["head_out"]}},
-        "relu+head-int8": {"doc": "relu, and the whole head int8 (DESIGN warns: output scale)",
-                           "kwargs": {"op_types": relu, "exclude": []}},
-        "relu+attn-float": {"doc": "relu, attention's activation x activation MatMuls float",
-                            "kwargs": {"op_types": relu, "exclude": g["head"] + g["attention_act"]}},
-        "relu+per-tensor": {"doc": "relu, per-tensor weights everywhere",
-                            "kwargs": {"op_types": relu, "per_channel": False}},
-        "relu+more-ops": {"doc": "relu, and Add/MaxPool/Concat/shape ops quantized too (fewer "
-                                 "float islands, more QDQ fusion)",
-                          "kwargs": {"op_types": base_ops + MORE_OPS}},
-        "combined": {"doc": "relu + Legendre float + head hidden Gemms int8",
-                     "kwargs": {"op_types": relu, "exclude": g["head_out"] + g["legendre"]}},
+        "shipped": {"doc": "export/quantize.py as it is (float: " + (", ".join(shipped_float) or "none")
+                           + ")", "kwargs": None},
+        "no-relu": {"doc": "Conv/MatMul/Gemm only (the default before Relu was added): each Relu "
+                           "runs between a DQ and a Q instead of folding into its conv's scale",
+                    "kwargs": {"op_types": list(QUANTIZED_OPS)}},
+        "legendre-float": {"doc": "the Legendre propagation MatMuls left float (ORT does not fuse "
+                                  "them: per-channel along the reduction axis)",
+                           "kwargs": {"exclude": shipped_float + g["legendre"]}},
+        "legendre-per-tensor": {"doc": "the Legendre basis quantized per tensor so the MatMul "
+                                       "can fuse to QLinearMatMul",
+                                "kwargs": {"extra": {"TensorQuantOverrides": per_tensor_legendre}}},
+        "head-float": {"doc": "the whole pose head float (export/quantize.py's default before "
+                              "8618adb)", "kwargs": {"exclude": sorted(set(shipped_float + g["head"]))}},
+        "head-int8": {"doc": "the head's output Gemm int8 too (nothing float)",
+                      "kwargs": {"exclude": []}},
+        "attn-float": {"doc": "attention's activation x activation MatMuls float",
+                       "kwargs": {"exclude": shipped_float + g["attention_act"]}},
+        "per-tensor": {"doc": "per-tensor weights everywhere", "kwargs": {"per_channel": False}},
+        "more-ops": {"doc": "Add/MaxPool/Concat/shape ops quantized too (fewer float islands, "
+                            "more QDQ fusion)", "kwargs": {"op_types": ops + MORE_OPS}},
     }
 
 
@@ -154,6 +156,25 @@ def sqnr_db(ref, got) -> float:
     return float(10 * np.log10((signal ** 2).sum() / max((noise ** 2).sum(), 1e-30)))
 
 
+def add_scorer(a, meta):
+    """path -> mean ADD(-S) 0.1d [%] of that ONNX model on --data (the runtime session)."""
+    from types import SimpleNamespace
+
+    from poselectr.commands import bench
+    from poselectr.config import ModelConfig
+    from poselectr.evaluate import predict, score
+    from runtime.session import PoseSession
+
+    cfg = SimpleNamespace(model=ModelConfig(**meta.model_config))
+    batches, points = bench.evaluation_set(a.data, cfg, meta, a.split, a.data_limit or None)
+
+    def scorer(path: Path) -> float:
+        records = predict(PoseSession(path, threads=a.threads).infer, batches(), meta.translation)
+        return score(records, list(meta.objects), points)["mean"]["add_or_adds"]
+
+    return scorer
+
+
 def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
@@ -170,9 +191,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--max-seconds", type=float, default=6.0)
     p.add_argument("--calib", help="calibration set folder (default: 64 random crops as bench uses)")
+    p.add_argument("--calib-data", help="BOP root: calibrate every variant on --calib-count crops of "
+                   "its --calib-split (what `poselectr export` does with a dataset)")
+    p.add_argument("--calib-split", default="train")
+    p.add_argument("--calib-count", type=int, default=256)
     p.add_argument("--only", help="comma-separated quantization variant names")
     p.add_argument("--no-session", action="store_true", help="skip the session-option variants")
     p.add_argument("--no-profile", action="store_true", help="skip the per-variant ORT profile")
+    p.add_argument("--data", help="BOP root: also score ADD(-S) 0.1d per variant (trained models)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--data-limit", type=int, default=300)
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     meta = read_metadata(a.fp32)
@@ -181,12 +209,24 @@ def main(argv: list[str] | None = None) -> int:
 
         cs = load_calibration_set(a.calib, meta.input_size)
         images, idx = np.asarray(cs.images, np.float32), np.asarray(cs.obj_index, np.int64)
+    elif a.calib_data:
+        from types import SimpleNamespace
+
+        from poselectr.config import ModelConfig
+
+        cfg = SimpleNamespace(model=ModelConfig(**meta.model_config))
+        batches, _ = bench.evaluation_set(a.calib_data, cfg, meta, a.calib_split, a.calib_count)
+        got = list(batches())
+        images = np.concatenate([np.asarray(b["image"], np.float32) for b in got])
+        idx = np.concatenate([np.asarray(b["obj_index"], np.int64) for b in got])
     else:
         images = bench.random_crops(meta, 64, seed=1)
         idx = np.arange(len(images), dtype=np.int64) % len(meta.objects)
     held = bench.random_crops(meta, 64, seed=3)
     held_idx = np.arange(len(held), dtype=np.int64) % len(meta.objects)
     ref = outputs(a.fp32, held, held_idx)
+    scorer = add_scorer(a, meta) if a.data else None
+    fp32_accuracy = scorer(a.fp32) if scorer else None
 
     from export.quantize import quantize_int8
 
@@ -213,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
         got = outputs(path, held, held_idx)
         r = {"doc": v["doc"], "path": str(path), "bytes": path.stat().st_size,
              "sqnr_db": sqnr_db(ref, got), "max_abs_diff": float(np.abs(got - ref).max())}
+        if scorer:
+            r["add_s"] = scorer(path)
+            r["add_s_change"] = r["add_s"] - fp32_accuracy
         if not a.no_profile:
             prof = profile_int8.profile(str(path), a.threads, 100, 1, "all", False, {})
             r.update({k: prof[k] for k in ("share_int8_kernels", "share_qdq", "share_float")})
@@ -248,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
             session[name] = {"doc": v["doc"], **({"p50_ms": sdone[name]["p50"],
                                                   "vs_default": bench.paired_ratio(sdone[name], sbase)}
                                                  if name in sdone and sbase else {"error": "failed"})}
-    report = {"fp32": str(a.fp32), "threads": a.threads, "batch": 1, "runs": a.runs,
+    report = {"fp32": str(a.fp32), "fp32_add_s": fp32_accuracy, "threads": a.threads, "batch": 1,
+              "runs": a.runs,
               "rounds": a.rounds, "fp32_bytes": a.fp32.stat().st_size,
               "ort_fp32_p50_ms": done.get("ort-fp32", {}).get("p50"),
               "quantization": results, "session": session, "skipped": skipped}
@@ -263,20 +307,25 @@ def markdown(r: dict) -> str:
     def f(v, fmt="{:.2f}"):
         return "–" if v is None else fmt.format(v)
 
+    acc = r.get("fp32_add_s") is not None
     L = [f"### int8 variants ({r['threads']} threads, batch 1, {r['runs']} runs in {r['rounds']} "
-         f"interleaved rounds; ORT fp32 p50 {f(r['ort_fp32_p50_ms'])} ms)", "",
-         "| variant | p50 ms | x shipped | x ort-fp32 | file / fp32 | output SQNR dB | leftover Q/DQ "
+         f"interleaved rounds; ORT fp32 p50 {f(r['ort_fp32_p50_ms'])} ms"
+         + (f", fp32 ADD(-S) 0.1d {r['fp32_add_s']:.1f}%)" if acc else ")"), "",
+         "| variant | p50 ms | x shipped | x ort-fp32 | file / fp32 | output SQNR dB "
+         + ("| ADD(-S) change pts " if acc else "") + "| leftover Q/DQ "
          "| int8 / QDQ / float kernel time | what changed |",
-         "|---|---:|---:|---:|---:|---:|---:|---|---|"]
+         "|---|---:|---:|---:|---:|---:|" + ("---:|" if acc else "") + "---:|---|---|"]
     for name, v in r["quantization"].items():
         if "error" in v:
-            L.append(f"| {name} | – | – | – | – | – | – | – | {v['doc']}; failed: {v['error']} |")
+            L.append(f"| {name} | – | – | – | – | – | " + ("– | " if acc else "")
+                     + f"– | – | {v['doc']}; failed: {v['error']} |")
             continue
         split = (f"{v['share_int8_kernels']:.0%} / {v['share_qdq']:.0%} / {v['share_float']:.0%}"
                  if "share_qdq" in v else "–")
         L.append(f"| {name} | {f(v.get('p50_ms'))} | {f(v.get('vs_shipped'))} | {f(v.get('vs_ort_fp32'))} "
-                 f"| {v['bytes'] / r['fp32_bytes']:.3f} | {v['sqnr_db']:.1f} | {v.get('leftover_qdq', '–')} "
-                 f"| {split} | {v['doc']} |")
+                 f"| {v['bytes'] / r['fp32_bytes']:.3f} | {v['sqnr_db']:.1f} "
+                 + (f"| {f(v.get('add_s_change'), '{:+.1f}')} " if acc else "")
+                 + f"| {v.get('leftover_qdq', '–')} | {split} | {v['doc']} |")
     if r["session"]:
         L += ["", "### session options on the shipped int8 model", "",
               "| option | p50 ms | x runtime default | what |", "|---|---:|---:|---|"]

@@ -312,7 +312,7 @@ def latency_stats(rounds: list[list[float]]) -> dict:
     import numpy as np
 
     lat = np.concatenate([np.asarray(r, float) for r in rounds if r])
-    out = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 90, 99)}
+    out = {f"p{q}": float(np.percentile(lat, q)) for q in (10, 50, 90, 99)}
     out.update(mean=float(lat.mean()), min=float(lat.min()), runs=int(lat.size),
                round_medians=[float(np.median(r)) for r in rounds if r])
     return out
@@ -511,7 +511,7 @@ class Bench:
                 "backend": w.spec["backend"], "threads": w.spec["threads"],
                 "undistort": w.spec["undistort"], "frames": lat["runs"],
                 "fps": 1e3 / lat["mean"], "fps_p50": 1e3 / lat["p50"],
-                "frame_ms": {k: lat[k] for k in ("p50", "p90", "p99", "mean", "min")},
+                "frame_ms": {k: lat[k] for k in ("p10", "p50", "p90", "p99", "mean", "min")},
                 "stage_ms": w.final.get("stage_ms"), "frame": w.info.get("frame"),
                 "rss_peak_mb": w.final.get("rss_peak_mb"), "background_cpu": w.load,
             })
@@ -1203,24 +1203,28 @@ def targets(report: dict) -> list[dict]:
     get = {r["backend"]: r for r in rows if r["batch"] == 1 and r["threads"] == threads}
     out = []
 
-    def add(name, value, target, better):
+    def add(name, value, target, better, value_p10=None):
         met = None if value is None else bool(value <= target if better == "<=" else value >= target)
         out.append({"target": name, "value": value, "goal": f"{better} {target}", "met": met,
-                    "threads": threads, "batch": 1})
+                    "threads": threads, "batch": 1, "value_at_p10": value_p10})
+
+    def p10_ratio(a, b):
+        return a["latency_ms"]["p10"] / b["latency_ms"]["p10"] if a and b else None
 
     i8, tf, of = get.get("ort-int8"), get.get("torch-fp32"), get.get("ort-fp32")
     add("ort-int8 / torch-fp32 latency (paired p50)", i8 and tf and i8["ratio_vs_torch"],
-        TARGETS["int8_vs_torch"], "<=")
+        TARGETS["int8_vs_torch"], "<=", p10_ratio(i8, tf))
     add("ort-int8 / ort-fp32 latency (paired p50)", i8 and of and i8["ratio_vs_ort_fp32"],
-        TARGETS["int8_vs_ort_fp32"], "<=")
+        TARGETS["int8_vs_ort_fp32"], "<=", p10_ratio(i8, of))
     e2e = [e for e in report["e2e"]
            if e["backend"] == "ort-int8" and e["threads"] == threads and e["undistort"]]
     add("end-to-end FPS (ort-int8, undistortion, 1 box)", e2e[0]["fps"] if e2e else None,
-        TARGETS["e2e_fps"], ">=")
+        TARGETS["e2e_fps"], ">=", 1e3 / e2e[0]["frame_ms"]["p10"] if e2e else None)
     eff = [e for e in report["efficiency"]["rows"]
            if e["backend"] == "ort-int8" and e["threads"] == threads and e["batch"] == 1]
-    add("ort-int8 int8 ops/s / VNNI peak", eff[0]["fraction_vnni_peak"] if eff else None,
-        TARGETS["vnni_fraction"], ">=")
+    frac = eff[0]["fraction_vnni_peak"] if eff else None
+    add("ort-int8 int8 ops/s / VNNI peak", frac, TARGETS["vnni_fraction"], ">=",
+        frac * i8["latency_ms"]["p50"] / i8["latency_ms"]["p10"] if frac and i8 else None)
     add("int8 file / fp32 file", report["model"]["file_ratio_int8_vs_fp32"],
         TARGETS["int8_file_ratio"], "<=")
     return out
@@ -1360,11 +1364,13 @@ def markdown(rep: dict) -> str:
                   f"{_f(nd['dominates_from_nodes'], '{}', 'beyond the measured range')}.", ""]
     tt = rep["targets"][0]["threads"] if rep["targets"] else 2
     L += [f"## Targets (issue 7: edge preset, batch 1, 2 threads; measured at {tt} threads)", "",
-          "| target | measured | goal | met |", "|---|---:|---|---|"]
+          "| target | measured | goal | met | same from p10 latencies |", "|---|---:|---|---|---:|"]
     for t in rep["targets"]:
         met = "yes" if t["met"] else ("no" if t["met"] is not None else "–")
-        L.append(f"| {t['target']} | {_f(t['value'], '{:.3f}')} | {t['goal']} | {met} |")
-    L.append("")
+        L.append(f"| {t['target']} | {_f(t['value'], '{:.3f}')} | {t['goal']} | {met} "
+                 f"| {_f(t.get('value_at_p10'), '{:.3f}')} |")
+    L += ["", "The last column recomputes each latency-based target from the 10th-percentile "
+          "latencies, which background load disturbs least; the file ratio has no such column.", ""]
     if rep["skipped"]:
         L += ["## Skipped", ""] + [f"- {s['what']}: {s['reason']}" for s in rep["skipped"]] + [""]
     L.append(f"Measured in one run of {rep.get('seconds', 0):.0f} s; compare ratios within a run, "
