@@ -15,6 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--opset", type=int, default=17)
     p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch axis (default: 1)")
     p.add_argument("--int8", action="store_true", help="also write OUT with .int8.onnx")
+    p.add_argument("--sparsemax", default="fixed-point", choices=["fixed-point", "sort"],
+                   help="how sparsemax is written: sort-free fixed point with the steps the "
+                        "--calib crops need (default, faster in ONNX Runtime) or TopK sort")
     p.add_argument("--calib", type=Path, help="calibration set folder, or a BOP dataset root")
     p.add_argument("--calib-split", default="train", help="split of a BOP --calib dataset")
     p.add_argument("--calib-samples", type=int, default=256)
@@ -103,17 +106,22 @@ def run(args: argparse.Namespace) -> int:
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     objects = objects_from_checkpoint(ckpt)
     meta = metadata_for(cfg, objects)
-    info = export_onnx(model, meta, args.out, opset=args.opset, dynamic_batch=args.dynamic_batch)
+    if args.int8 and args.calib is None:
+        raise PoselectrError("--int8 needs --calib (a calibration set folder or a BOP root)")
+    calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
+             if args.calib is not None else None)
+    info = export_onnx(model, meta, args.out, opset=args.opset, dynamic_batch=args.dynamic_batch,
+                       sparsemax=args.sparsemax, probe=calib[:2] if calib else None)
     report = {"fp32": {**asdict(info), "path": str(info.path),
                        "bytes": args.out.stat().st_size}}
     print(f"fp32: {args.out} ({report['fp32']['bytes'] / 1e6:.2f} MB, opset {info.opset}, "
           f"{info.nodes_before_simplify} -> {info.nodes_after_simplify} nodes after onnxsim, "
           f"max |onnx - torch| {info.max_abs_diff_vs_torch:.2e})")
+    if info.sparsemax_steps:
+        print(f"sparsemax: fixed point, steps per attention layer {info.sparsemax_steps} "
+              f"(counted on {'the --calib crops' if calib else 'random crops'} + margin)")
     if args.int8:
-        if args.calib is None:
-            raise PoselectrError("--int8 needs --calib (a calibration set folder or a BOP root)")
-        images, idx, digest = calibration_arrays(args.calib, meta, args.calib_split,
-                                                 args.calib_samples)
+        images, idx, digest = calib
         # Stamp the calibration hash into the fp32 model too: both files name the same set.
         import onnx
 

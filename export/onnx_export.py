@@ -5,6 +5,11 @@ the opset asked for (the dynamo exporter bumps to >= 18 and needs onnxscript); t
 written file is checked, not assumed. The graph-Laplacian polynomials are registered buffers, so
 they become constant initializers: no eigendecomposition or recursion survives in the graph,
 which `check_static_graph` asserts.
+
+Sparsemax is written sort-free by default ("fixed-point": Michelot's iteration unrolled, see
+poselectr.layers.sparsemax): ONNX Runtime's TopK was the slowest single node of the int8 edge
+model. Each attention layer gets the steps its scores need on the probe crops (the calibration
+set when there is one) plus a margin, and the export is verified against the exact sort form.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import io
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +32,9 @@ from runtime.metadata import (INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_PO
 SUPPORTED_OPSETS = range(13, 22)
 # Ops that would mean the Laplacian basis is recomputed at run time, or a custom op crept in.
 FORBIDDEN_OPS = {"Eig", "Eigh", "Svd", "Loop", "Scan", "If"}
+SPARSEMAX_FORMS = ("fixed-point", "sort")
+# Steps added to the most any probe row needed: scores the probes did not show may need more.
+SPARSEMAX_STEP_MARGIN = 2
 
 
 @dataclass
@@ -39,10 +48,63 @@ class ExportInfo:
     max_abs_diff_vs_torch: float
     seconds: float
     notes: list[str] = field(default_factory=list)
+    sparsemax_form: str = "sort"
+    sparsemax_steps: dict[str, int] = field(default_factory=dict)
+
+
+def sparsemax_attention(model: torch.nn.Module) -> dict[str, torch.nn.Module]:
+    """name -> each SpatialSelfAttention of `model` that normalizes with sparsemax."""
+    from poselectr.layers.attention import SpatialSelfAttention
+
+    return {name: m for name, m in model.named_modules()
+            if isinstance(m, SpatialSelfAttention) and m.normalizer == "sparsemax"}
+
+
+@torch.no_grad()
+def fixed_point_steps_needed(model: torch.nn.Module, images: torch.Tensor,
+                             obj_index: torch.Tensor, batch: int = 32) -> dict[str, int]:
+    """name -> the steps Michelot's fixed point needs on that layer's scores for these inputs.
+
+    Args:
+        images: (N, 3, S, S) normalized crops; obj_index: (N,) int64.
+    """
+    from poselectr.layers.sparsemax import fixed_point_steps
+
+    layers = sparsemax_attention(model)
+    needed = dict.fromkeys(layers, 1)
+
+    def hook(name):
+        def record(module, inputs):
+            needed[name] = max(needed[name], fixed_point_steps(module.scores(inputs[0])))
+        return record
+
+    handles = [m.register_forward_pre_hook(hook(n)) for n, m in layers.items()]
+    try:
+        for i in range(0, len(images), batch):
+            model(images[i:i + batch], obj_index[i:i + batch])
+    finally:
+        for h in handles:
+            h.remove()
+    return needed
+
+
+@contextmanager
+def fixed_point_sparsemax(model: torch.nn.Module, steps: dict[str, int]):
+    """Trace-time switch: the named attention layers use the fixed point with these steps."""
+    layers = sparsemax_attention(model)
+    try:
+        for name, k in steps.items():
+            layers[name].fixed_point_steps = int(k)
+        yield
+    finally:
+        for m in layers.values():
+            m.fixed_point_steps = None
 
 
 def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str | Path,
-                opset: int = 17, dynamic_batch: bool = True, simplify: bool = True) -> ExportInfo:
+                opset: int = 17, dynamic_batch: bool = True, simplify: bool = True,
+                sparsemax: str = "fixed-point",
+                probe: tuple[np.ndarray, np.ndarray] | None = None) -> ExportInfo:
     """Export `model` (eval mode, fp32) to `out_path` atomically.
 
     Args:
@@ -50,18 +112,38 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
         metadata: the runtime contract written into `metadata_props`.
         opset: ONNX opset to write (13..21).
         dynamic_batch: keep the batch axis symbolic (else fixed to 1).
+        sparsemax: "fixed-point" (sort-free, faster in ONNX Runtime) or "sort" (TopK).
+        probe: (images (N,3,S,S) float32, obj_index (N,) int64) crops like the deployed ones,
+            e.g. the calibration set: the fixed point's steps are counted on them, and the
+            export is checked against PyTorch on (up to 16 of) them. Default: random crops.
     """
     if opset not in SUPPORTED_OPSETS:
         raise PoselectrError(f"opset {opset} is not supported; use one of "
                              f"{SUPPORTED_OPSETS.start}..{SUPPORTED_OPSETS.stop - 1} (17 is tested)")
+    if sparsemax not in SPARSEMAX_FORMS:
+        raise PoselectrError(f"unknown sparsemax form {sparsemax!r}; use one of "
+                             f"{', '.join(SPARSEMAX_FORMS)}")
     t0 = time.perf_counter()
     model = model.float().eval().to(memory_format=torch.contiguous_format)
     s = metadata.input_size
     x = torch.randn(2 if dynamic_batch else 1, 3, s, s, generator=torch.Generator().manual_seed(0))
     idx = torch.zeros(x.shape[0], dtype=torch.long)
+    checks = [(x, idx)]
+    if probe is not None:
+        images, obj = torch.as_tensor(probe[0], dtype=torch.float32), torch.as_tensor(probe[1])
+        if images.ndim != 4 or tuple(images.shape[1:]) != (3, s, s) or len(obj) != len(images):
+            raise PoselectrError(f"probe crops must be (N, 3, {s}, {s}) with N object indices, "
+                                 f"got {tuple(images.shape)} and {tuple(obj.shape)}")
+        checks.append((images[:16], obj[:16].long()))
+    else:
+        images, obj = x, idx
+    steps: dict[str, int] = {}
+    if sparsemax == "fixed-point" and sparsemax_attention(model):
+        steps = {name: k + SPARSEMAX_STEP_MARGIN
+                 for name, k in fixed_point_steps_needed(model, images, obj.long()).items()}
     buf = io.BytesIO()
     axes = {INPUT_IMAGE: {0: "batch"}, INPUT_OBJECT: {0: "batch"}, OUTPUT_POSE: {0: "batch"}}
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), fixed_point_sparsemax(model, steps):
         warnings.simplefilter("ignore")  # tracer warnings on the input-shape checks
         torch.onnx.export(model, (x, idx), buf, input_names=[INPUT_IMAGE, INPUT_OBJECT],
                           output_names=[OUTPUT_POSE], opset_version=opset, dynamo=False,
@@ -83,10 +165,12 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
     onnx.checker.check_model(proto, full_check=True)
     check_static_graph(proto)
     set_metadata(proto, metadata)
-    with torch.no_grad():
-        ref = model(x, idx).numpy()
-    got = run_onnx_bytes(proto.SerializeToString(), x.numpy(), idx.numpy())
-    diff = float(np.abs(got - ref).max())
+    diff = 0.0
+    for xi, ii in checks if dynamic_batch else [(c[0][:1], c[1][:1]) for c in checks]:
+        with torch.no_grad():
+            ref = model(xi, ii).numpy()  # the exact sort form: fixed_point_sparsemax is undone
+        got = run_onnx_bytes(proto.SerializeToString(), xi.numpy(), ii.numpy())
+        diff = max(diff, float(np.abs(got - ref).max()))
     if not diff < 1e-3:
         raise RuntimeError(f"exported graph disagrees with PyTorch by {diff:.3g}; not written")
     write_model_atomic(proto, out_path)
@@ -95,6 +179,7 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
         nodes_before_simplify=nodes_before, nodes_after_simplify=len(proto.graph.node),
         op_types=sorted({n.op_type for n in proto.graph.node}), max_abs_diff_vs_torch=diff,
         seconds=time.perf_counter() - t0, notes=notes,
+        sparsemax_form=sparsemax if steps else "sort", sparsemax_steps=steps,
     )
 
 

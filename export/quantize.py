@@ -1,8 +1,8 @@
 """int8 static quantization with ONNX Runtime: QDQ, per-channel int8 weights, uint8 activations.
 
-Only Conv, MatMul and Gemm are quantized: they carry nearly all the MACs, and everything else
-(sparsemax's TopK/CumSum/ReduceMax, LayerNorm, softmax, the Legendre propagation's reshapes)
-stays float. The pose head's last Gemm stays float by default: its 12 outputs mix rotation
+Only Conv, MatMul and Gemm are quantized (and Relu, folded into its conv): they carry nearly
+all the MACs, and everything else (sparsemax, LayerNorm, softmax, the Legendre propagation's
+reshapes) stays float. The pose head's last Gemm stays float by default: its 12 outputs mix rotation
 entries in [-1, 1] with translation codes on other scales under one activation scale.
 Measured on the trained edge model (800 held-out crops, docs/RESULTS.md): everything quantized
 0.0 points ADD(-S) and 4.7 mm mean ADD drift; head MLP quantized with the last Gemm float +0.1
@@ -27,6 +27,11 @@ from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, ModelMetad
 
 METHODS = ("minmax", "percentile", "entropy")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
+# What the quantizer is told to quantize: the MAC-carrying ops, and Relu, which it folds into the
+# preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it (the
+# int8 edge model ran 0.93x the time, output SQNR 23.9 vs 21.9 dB, ADD(-S) unchanged:
+# benchmarks/quant_variants.py, docs/BENCHMARKS.md).
+OP_TYPES_TO_QUANTIZE = QUANTIZED_OPS + ("Relu",)
 DEFAULT_FLOAT_SCOPES = ("/head/out/",)
 
 
@@ -117,7 +122,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             cache = Path(tmp) / "ranges.json"
             _entropy_ranges(pre, Path(tmp), images, obj_index, cache)
         quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
-                        quant_format=QuantFormat.QDQ, op_types_to_quantize=list(QUANTIZED_OPS),
+                        quant_format=QuantFormat.QDQ,
+                        op_types_to_quantize=list(OP_TYPES_TO_QUANTIZE),
                         per_channel=True, activation_type=QuantType.QUInt8,
                         weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
                         calibrate_method=calib, extra_options=extra,
@@ -141,7 +147,7 @@ def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.nd
                                                     save_tensors_data)
 
     calibrator = create_calibrator(
-        model, list(QUANTIZED_OPS), augmented_model_path=str(tmp / "augmented.onnx"),
+        model, list(OP_TYPES_TO_QUANTIZE), augmented_model_path=str(tmp / "augmented.onnx"),
         calibrate_method=CalibrationMethod.Entropy,
         extra_options={"symmetric": False, "num_bins": num_bins,
                        "num_quantized_bins": num_quantized_bins})

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from poselectr.layers.sparsemax import sparsemax
+from poselectr.layers.sparsemax import sparsemax, sparsemax_fixed_point
 
 NORMALIZERS = {"sparsemax": sparsemax, "softmax": lambda x, dim=-1: torch.softmax(x, dim=dim)}
 
@@ -33,6 +33,9 @@ class SpatialSelfAttention(nn.Module):
         self.scale = (dim // heads) ** -0.5
         self.normalizer = normalizer
         self._normalize = NORMALIZERS[normalizer]
+        # None: the exact sort form (training, evaluation). The exporter sets a step count while
+        # it traces, to write the sort-free fixed point (see export.onnx_export).
+        self.fixed_point_steps: int | None = None
         self.qkv = nn.Linear(dim, 3 * dim)
         self.out = nn.Linear(dim, dim)
 
@@ -48,8 +51,16 @@ class SpatialSelfAttention(nn.Module):
         y = torch.matmul(self._attend(q, k), v).transpose(1, 2).reshape(b, n, d)
         return self.out(y)
 
+    def scores(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, N, D) -> (B, heads, N, N) scaled scores q k^T / sqrt(d), before normalizing."""
+        q, k, _ = self._split(x)
+        return torch.matmul(q, k.transpose(-2, -1)) * self.scale
+
     def _attend(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        return self._normalize(torch.matmul(q, k.transpose(-2, -1)) * self.scale, dim=-1)
+        s = torch.matmul(q, k.transpose(-2, -1)) * self.scale
+        if self.normalizer == "sparsemax" and self.fixed_point_steps is not None:
+            return sparsemax_fixed_point(s, -1, self.fixed_point_steps)
+        return self._normalize(s, dim=-1)
 
     def _split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         b, n, d = x.shape

@@ -42,10 +42,13 @@ def test_export_writes_pinned_opset_metadata_and_matches_torch(exported):
 
 
 def test_polynomials_are_constant_initializers_and_sparsemax_is_standard_ops(exported):
-    model, meta, path, _ = exported
+    model, meta, path, info = exported
     proto = onnx.load(str(path))
     ops = {n.op_type for n in proto.graph.node}
-    assert {"TopK", "CumSum", "ReduceMax"} <= ops
+    assert "TopK" not in ops and "ReduceMax" in ops  # the sort-free fixed point by default
+    assert info.sparsemax_form == "fixed-point"
+    assert set(info.sparsemax_steps) == {"stages.0.attn", "stages.2.attn"}
+    assert all(k >= 1 for k in info.sparsemax_steps.values())
     assert all(n.domain in ("", "ai.onnx") for n in proto.graph.node)
     expected = legendre_basis(grid_laplacian(2, 2), 3).reshape(-1, 4)
     inits = [onnx.numpy_helper.to_array(i) for i in proto.graph.initializer]
@@ -103,3 +106,35 @@ def test_int8_quantizes_convs_keeps_head_output_float_and_checks_calibration(exp
         quantize_int8(path, tmp_path / "x.onnx", imgs[:0], np.zeros(0, np.int64))
     with pytest.raises(PoselectrError, match="rebuild the calibration set"):
         quantize_int8(path, tmp_path / "x.onnx", imgs[:, :, :32, :32], np.zeros(8, np.int64))
+
+
+def test_sort_form_still_exports_and_both_forms_agree(exported, tmp_path):
+    import onnxruntime as ort
+
+    model, meta, path, _ = exported
+    info = export_onnx(model, meta, tmp_path / "sort.onnx", sparsemax="sort")
+    assert info.sparsemax_form == "sort" and info.sparsemax_steps == {}
+    assert "TopK" in {n.op_type for n in onnx.load(str(tmp_path / "sort.onnx")).graph.node}
+    x = np.random.default_rng(1).normal(size=(4, 3, 64, 64)).astype(np.float32) * 2
+    feed = {"image": x, "obj_index": np.array([0, 1, 0, 1])}
+    a = ort.InferenceSession(str(path)).run(None, feed)[0]
+    b = ort.InferenceSession(str(tmp_path / "sort.onnx")).run(None, feed)[0]
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    # the switch is a trace-time one: the model itself is left in its exact sort form
+    assert all(m.fixed_point_steps is None for m in model.modules() if hasattr(m, "fixed_point_steps"))
+
+
+def test_fixed_point_steps_come_from_the_probe_crops(tmp_path):
+    from export.onnx_export import SPARSEMAX_STEP_MARGIN, fixed_point_steps_needed
+
+    model, meta = _tiny()
+    # scores far apart need more steps than near-uniform ones: the probe decides
+    probe = (np.random.default_rng(2).normal(size=(6, 3, 64, 64)).astype(np.float32) * 8,
+             np.zeros(6, np.int64))
+    needed = fixed_point_steps_needed(model, torch.from_numpy(probe[0]), torch.from_numpy(probe[1]))
+    info = export_onnx(model, meta, tmp_path / "m.onnx", probe=probe)
+    assert info.sparsemax_steps == {k: v + SPARSEMAX_STEP_MARGIN for k, v in needed.items()}
+    with pytest.raises(PoselectrError, match="probe crops must be"):
+        export_onnx(model, meta, tmp_path / "bad.onnx", probe=(probe[0][:, :, :32], probe[1]))
+    with pytest.raises(PoselectrError, match="sparsemax form"):
+        export_onnx(model, meta, tmp_path / "bad.onnx", sparsemax="bisection")

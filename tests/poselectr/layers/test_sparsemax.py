@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from poselectr.layers import sparsemax
+from poselectr.layers.sparsemax import fixed_point_steps, sparsemax_fixed_point
 from poselectr.layers.attention import SpatialSelfAttention
 
 
@@ -57,3 +58,42 @@ def test_sparsemax_inside_attention_rows_sum_to_one():
 def test_unknown_normalizer_is_named():
     with pytest.raises(ValueError, match="sparsemax"):
         SpatialSelfAttention(dim=8, heads=2, normalizer="entmax")
+
+
+@pytest.mark.parametrize("scale", [0.05, 1.0, 4.0, 30.0])
+def test_fixed_point_is_exact_once_it_has_the_steps_it_needs(scale):
+    x = torch.randn(200, 64, dtype=torch.float64) * scale
+    steps = fixed_point_steps(x)
+    assert 1 <= steps <= 64
+    torch.testing.assert_close(sparsemax_fixed_point(x, -1, steps), sparsemax(x), atol=1e-10, rtol=0)
+    torch.testing.assert_close(sparsemax_fixed_point(x, -1, steps + 3), sparsemax(x), atol=1e-10,
+                               rtol=0)
+
+
+def test_fixed_point_with_too_few_steps_keeps_extra_mass_never_less():
+    x = torch.randn(500, 64, dtype=torch.float64) * 2
+    steps = fixed_point_steps(x)
+    assert steps >= 2  # 500 random rows always need more than one step
+    short = sparsemax_fixed_point(x, -1, 1)
+    assert torch.all(short.sum(-1) >= 1 - 1e-12)
+    assert (short.sum(-1) > 1 + 1e-6).any()  # not exact yet: tau still below the true one
+    assert torch.all((short > 0) >= (sparsemax(x) > 0))  # support only shrinks towards exact
+
+
+def test_fixed_point_other_dim_low_precision_and_bad_steps():
+    x = torch.randn(3, 9, 5)
+    torch.testing.assert_close(sparsemax_fixed_point(x, 1, 9), sparsemax(x, 1), atol=1e-6, rtol=0)
+    y = sparsemax_fixed_point(x.bfloat16(), -1, 5)
+    assert y.dtype == torch.bfloat16
+    with pytest.raises(ValueError, match="steps >= 1"):
+        sparsemax_fixed_point(x, -1, 0)
+
+
+def test_attention_uses_the_fixed_point_only_when_told():
+    attn = SpatialSelfAttention(dim=32, heads=4, normalizer="sparsemax")
+    x = torch.randn(2, 16, 32) * 4
+    exact = attn.attention_map(x)
+    attn.fixed_point_steps = 1
+    assert not torch.allclose(attn.attention_map(x), exact)  # one step is not enough here
+    attn.fixed_point_steps = fixed_point_steps(attn.scores(x))
+    torch.testing.assert_close(attn.attention_map(x), exact, atol=1e-6, rtol=0)
