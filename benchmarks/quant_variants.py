@@ -2,6 +2,7 @@
 
     python benchmarks/quant_variants.py --fp32 OUT/model.onnx [--out DIR] [--threads 2]
         [--runs 200] [--rounds 10] [--calib DIR] [--only NAME,...] [--no-session]
+        [--extra NAME=M.int8.onnx,...] [--data BOP_ROOT]
 
 Each variant re-quantizes the fp32 model with ORT's `quantize_static` (the same QDQ recipe as
 export/quantize.py, with one option changed) or runs the shipped int8 model with other session
@@ -11,7 +12,8 @@ ORT fp32; output drift against fp32 on held-out random crops (SQNR of the 12 out
 over the crops: with random weights this is the only accuracy proxy there is; redo on a
 trained checkpoint with ADD(-S)); what is left of QDQ in ORT's optimized graph and the
 profiler's int8 / Q-DQ / float kernel-time split. These are experiments for the export owner:
-nothing here changes export/quantize.py.
+nothing here changes export/quantize.py. `--extra` measures other int8 files of the same model
+beside them (e.g. one exported with `poselectr export --sparsemax sort`).
 """
 
 from __future__ import annotations
@@ -196,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calib-split", default="train")
     p.add_argument("--calib-count", type=int, default=256)
     p.add_argument("--only", help="comma-separated quantization variant names")
+    p.add_argument("--extra", default="", help="NAME=PATH,...: int8 files of the same model "
+                   "measured beside the variants (as they are, not re-quantized)")
     p.add_argument("--no-session", action="store_true", help="skip the session-option variants")
     p.add_argument("--no-profile", action="store_true", help="skip the per-variant ORT profile")
     p.add_argument("--data", help="BOP root: also score ADD(-S) 0.1d per variant (trained models)")
@@ -234,12 +238,19 @@ def main(argv: list[str] | None = None) -> int:
     if a.only:
         keep = set(a.only.split(",")) | {"shipped"}
         table = {k: v for k, v in table.items() if k in keep}
+    for item in filter(None, a.extra.split(",")):
+        name, _, given = item.partition("=")
+        if not given or not Path(given).is_file():
+            p.error(f"--extra {item!r}: give NAME=PATH of an existing int8 ONNX file")
+        table[name] = {"doc": f"given file {given}", "kwargs": None, "file": Path(given)}
     files: dict[str, Path] = {}
     results: dict[str, dict] = {}
     for name, v in table.items():
         path = a.out / (re.sub(r"[^a-z0-9]+", "-", name) + ".int8.onnx")
         try:
-            if v["kwargs"] is None:
+            if v.get("file"):
+                path = v["file"]
+            elif v["kwargs"] is None:
                 if a.int8:
                     path = a.int8
                 else:

@@ -1360,10 +1360,13 @@ def markdown(rep: dict) -> str:
                   f"{nd['preset_nodes']}-node block swapped for this one (the rest of the model as "
                   f"timed at the preset). The dense (K+1)N x N propagation outgrows the block's "
                   f"(K+1)D x D projection from N = D = {nd['propagation_exceeds_projection_from_nodes']}; "
-                  f"the block takes over half of the model's time from N = "
-                  f"{_f(nd['dominates_from_nodes'], '{}', 'beyond the measured range')}.", ""]
+                  + (f"the block takes over half of the model's time from N = {nd['dominates_from_nodes']}."
+                     if nd['dominates_from_nodes'] is not None else
+                     "the block stays under half of the model's time over the measured range."), ""]
     tt = rep["targets"][0]["threads"] if rep["targets"] else 2
-    L += [f"## Targets (issue 7: edge preset, batch 1, 2 threads; measured at {tt} threads)", "",
+    preset = rep["model"]["preset"]
+    scope = "" if preset == "edge" else f"; set for the edge preset, shown for this {preset} model"
+    L += [f"## Targets (issue 7: batch 1, 2 threads; measured at {tt} threads{scope})", "",
           "| target | measured | goal | met | same from p10 latencies |", "|---|---:|---|---|---:|"]
     for t in rep["targets"]:
         met = "yes" if t["met"] else ("no" if t["met"] is not None else "–")
