@@ -239,6 +239,7 @@ def test_modes_and_errors(tmp_path: Path) -> None:
             log.log_frame(0, _image(0), K, [_Pose(77, "ghost", np.eye(3), np.ones(3))], OBJECTS)
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # still open: no footer yet
 def test_saving_has_the_frames_on_disk_every_flush_tick(tmp_path: Path) -> None:
     """A killed saving run keeps what it logged up to the last tick, not only at close."""
     import time
