@@ -28,9 +28,9 @@ from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, ModelMetad
 METHODS = ("minmax", "percentile", "entropy")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # What the quantizer is told to quantize: the MAC-carrying ops, and Relu, which it folds into the
-# preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it (the
-# int8 edge model ran 0.93x the time, output SQNR 23.9 vs 21.9 dB, ADD(-S) unchanged:
-# benchmarks/quant_variants.py, docs/BENCHMARKS.md).
+# preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it
+# (without it the int8 edge model took 1.15x the time at 21.8 vs 23.8 dB output SQNR, ADD(-S)
+# within noise: benchmarks/quant_variants.py, docs/BENCHMARKS.md).
 OP_TYPES_TO_QUANTIZE = QUANTIZED_OPS + ("Relu",)
 DEFAULT_FLOAT_SCOPES = ("/head/out/",)
 
