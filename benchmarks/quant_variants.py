@@ -53,7 +53,7 @@ def graph_nodes(fp32: Path) -> dict[str, list[str]]:
 
 
 def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
-                     op_types=("Conv", "MatMul", "Gemm", "Relu"),
+                     op_types: tuple[str, ...] | list[str] | None = None,
                      exclude: list[str] | None = None, per_channel: bool = True,
                      extra: dict | None = None, activation: str = "QUInt8") -> Path:
     """export/quantize.py's recipe (QDQ, MinMax, u8 activations, s8 per-channel weights, pose
@@ -62,7 +62,8 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from export.onnx_export import set_metadata, write_model_atomic
-    from export.quantize import ArrayReader, _with_precision, default_float_nodes, read_metadata
+    from export.quantize import (OP_TYPES_TO_QUANTIZE, ArrayReader, _with_precision,
+                                 default_float_nodes, read_metadata)
 
     import onnx
 
@@ -74,7 +75,7 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
         quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
         q = Path(tmp) / "q.onnx"
         quantize_static(str(pre), str(q), ArrayReader(images, obj_index), quant_format=QuantFormat.QDQ,
-                        op_types_to_quantize=list(op_types), per_channel=per_channel,
+                        op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE), per_channel=per_channel,
                         activation_type=getattr(QuantType, activation), weight_type=QuantType.QInt8,
                         nodes_to_exclude=list(exclude), calibrate_method=CalibrationMethod.MinMax,
                         extra_options=options)

@@ -54,10 +54,13 @@ class SpatialSelfAttention(nn.Module):
     def scores(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, N, D) -> (B, heads, N, N) scaled scores q k^T / sqrt(d), before normalizing."""
         q, k, _ = self._split(x)
+        return self._scores(q, k)
+
+    def _scores(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         return torch.matmul(q, k.transpose(-2, -1)) * self.scale
 
     def _attend(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        s = torch.matmul(q, k.transpose(-2, -1)) * self.scale
+        s = self._scores(q, k)
         if self.normalizer == "sparsemax" and self.fixed_point_steps is not None:
             return sparsemax_fixed_point(s, -1, self.fixed_point_steps)
         return self._normalize(s, dim=-1)
