@@ -539,7 +539,7 @@ class Bench:
         out = {}
         for backend in backends:
             predictor = make_predictor(backend, self.model, model_file(backend, files), max(a.threads))
-            summary = score(predict(predictor, batches(), self.meta.translation),
+            summary = score(predict(predictor, batches(), self.meta.translation, self.meta.rotation),
                             list(self.meta.objects), points)
             out[backend] = {"mean_add_or_adds": summary["mean"]["add_or_adds"],
                             "per_object": {k: v["add_or_adds"] for k, v in summary["per_object"].items()},
@@ -1256,7 +1256,8 @@ def markdown(rep: dict) -> str:
              f"openvino {ver.get('openvino') or 'not installed'}; load average "
              f"{', '.join(f'{x:.2f}' for x in mach['load_average'])} at the start.")
     cfg, macs = m["config"], m["macs_onnx"]
-    L += ["", f"Model: {cfg['backbone']} ({cfg['backbone_stages']} stages) at {cfg['input_size']}px, "
+    cut = f" ({cfg['backbone_stages']} stages)" if cfg["backbone"].startswith("resnet") else ""
+    L += ["", f"Model: {cfg['backbone']}{cut} at {cfg['input_size']}px, "
           f"{m['graph_nodes']} graph nodes, {m['parameters'] / 1e6:.2f} M parameters, "
           f"{m['macs'] / 1e9:.3f} GMACs (torch counter; ONNX Conv/MatMul/Gemm "
           f"{macs['total'] / 1e9:.3f} G, in ORT int8 kernels {macs['int8_executed'] / 1e9:.3f} G), "

@@ -25,8 +25,9 @@ def run(args: argparse.Namespace) -> int:
     m = cfg.model
     side = m.grid_size()
     print(f"preset {cfg.preset}  variant {cfg.variant}")
-    print(f"  backbone        {m.backbone} ({m.backbone_stages} stages, output stride "
-          f"{m.output_stride}), input {m.input_size}x{m.input_size}")
+    cut = f"{m.backbone_stages} stages, " if m.backbone.startswith("resnet") else ""
+    print(f"  backbone        {m.backbone} ({cut}output stride {m.output_stride}), input "
+          f"{m.input_size}x{m.input_size}; {m.rotation} rotation, {m.translation} translation")
     print(f"  attention       {m.attention_blocks if m.attention else 0} blocks x {m.dim} wide, "
           f"{m.heads} heads, {m.normalizer}; distilling {'on' if m.distill else 'off'}")
     print(f"  feature grid    {prof.grid_before_distill}x{prof.grid_before_distill} tokens -> "

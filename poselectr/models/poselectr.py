@@ -11,6 +11,7 @@ from poselectr.config import ModelConfig
 from poselectr.layers import AttentionBlock, DistillingLayer, PolynomialGraphConv
 from poselectr.layers.positional import sincos_2d
 from poselectr.models.head import PoseHead
+from poselectr.models.efficientnet import LITE0_STRIDE16_BLOCKS, EfficientNetLite
 from poselectr.models.resnet import ResNet
 from runtime.errors import PoselectrError
 
@@ -23,7 +24,7 @@ class PoseLecTr(nn.Module):
     """
 
     def __init__(
-        self, *, backbone: ResNet, dim: int, grid: int, stages: nn.ModuleList,
+        self, *, backbone: nn.Module, dim: int, grid: int, stages: nn.ModuleList,
         graph: nn.ModuleList, head: PoseHead, input_size: int,
     ) -> None:
         super().__init__()
@@ -38,6 +39,10 @@ class PoseLecTr(nn.Module):
         self.input_size = input_size
 
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(image), obj_index)
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) crops -> (B, N, D) graph-node features, what the head reads."""
         if image.dim() != 4 or image.shape[1] != 3:
             raise PoselectrError(f"expected images (B, 3, H, W), got shape {tuple(image.shape)}")
         if image.shape[-2:] != (self.input_size, self.input_size):
@@ -57,12 +62,15 @@ class PoseLecTr(nn.Module):
                 x = stage(x)
         for layer in self.graph:
             x = layer(x)
-        return self.head(x, obj_index)
+        return x
 
 
 def build_model(cfg: ModelConfig) -> PoseLecTr:
     """The one place a config becomes layers."""
-    backbone = ResNet(cfg.backbone, stages=cfg.backbone_stages, output_stride=cfg.output_stride)
+    if cfg.backbone == "efficientnet_lite0":
+        backbone: nn.Module = EfficientNetLite(blocks=LITE0_STRIDE16_BLOCKS)
+    else:
+        backbone = ResNet(cfg.backbone, stages=cfg.backbone_stages, output_stride=cfg.output_stride)
     side = cfg.grid_size(before_distill=True)
     stages: list[nn.Module] = []
     distills_left = cfg.distill_steps if cfg.distill else 0

@@ -60,10 +60,15 @@ def test_variant_switches_change_the_graph():
 def test_object_aware_head_selects_per_object_outputs():
     model = build_model(make_config("edge", num_objects=4).model).eval()
     x = torch.randn(1, 3, 128, 128).repeat(4, 1, 1, 1)
+    ids = torch.tensor([2, 0, 3, 1])  # not the batch positions: the head must follow the ids
     with torch.no_grad():
         model.head.out.weight.normal_()
-        out = model(x, torch.arange(4))
+        out = model(x, ids)
+        alone = torch.cat([model(x[i:i + 1], ids[i:i + 1]) for i in range(4)])
+        every = model.head.out(model.head.mlp(model.head.norm(model.features(x[:1])).reshape(1, -1)))
     assert not torch.allclose(out[0], out[1])
+    torch.testing.assert_close(out, alone)
+    torch.testing.assert_close(out, every.reshape(4, 12)[ids])
 
 
 def test_bad_inputs_are_named():
