@@ -172,7 +172,8 @@ def add_scorer(a, meta):
     batches, points = bench.evaluation_set(a.data, cfg, meta, a.split, a.data_limit or None)
 
     def scorer(path: Path) -> float:
-        records = predict(PoseSession(path, threads=a.threads).infer, batches(), meta.translation)
+        records = predict(PoseSession(path, threads=a.threads).infer, batches(), meta.translation,
+                          meta.rotation)
         return score(records, list(meta.objects), points)["mean"]["add_or_adds"]
 
     return scorer

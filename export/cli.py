@@ -87,7 +87,8 @@ def metadata_for(cfg, objects, calib_hash: str = ""):
     from runtime.metadata import ModelMetadata
 
     return ModelMetadata(input_size=cfg.model.input_size, objects=tuple(objects),
-                         translation=cfg.model.translation, preset=cfg.preset, variant=cfg.variant,
+                         translation=cfg.model.translation, rotation=cfg.model.rotation,
+                         preset=cfg.preset, variant=cfg.variant,
                          model_config=cfg.to_dict()["model"], calibration_hash=calib_hash,
                          version=__version__)
 
@@ -178,7 +179,7 @@ def onnx_evaluator(root: Path, split: str, samples: int):
             ids = [o.obj_id for o in meta.objects]
             cache["ds"] = eval_dataset(root, split, ids, meta.input_size, meta.translation, samples)
             cache["points"] = model_points(cache["ds"].reader, ids)
-        recs = predict(sess.infer, iterate(cache["ds"]), meta.translation)
+        recs = predict(sess.infer, iterate(cache["ds"]), meta.translation, meta.rotation)
         return score(recs, list(meta.objects), cache["points"])["mean"]["add_or_adds"]
 
     return evaluate

@@ -50,17 +50,17 @@ def drift(reference: list[PoseRecord], other: list[PoseRecord],
 
 
 def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, objects,
-               points: dict[int, np.ndarray], gates: Gates) -> dict:
+               points: dict[int, np.ndarray], gates: Gates, rotation: str = "egocentric") -> dict:
     """Run every backend on the same crops; the first backend is the reference (PyTorch).
 
     Args:
         backends: name -> predictor, reference first.
         batches_fn: () -> iterable of dataset batches (called once per backend).
-        translation: the model's translation mode.
+        translation: the model's translation mode; rotation: its rotation mode.
         objects: the model's objects; points: obj_id -> (m, 3) model points [m].
     """
     names = list(backends)
-    records = {n: predict(backends[n], batches_fn(), translation) for n in names}
+    records = {n: predict(backends[n], batches_fn(), translation, rotation) for n in names}
     summaries = {n: score(records[n], objects, points) for n in names}
     ref = names[0]
     report: dict = {"reference": ref, "backends": {}, "gates": {}, "passed": True}

@@ -41,11 +41,14 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
         sess = PoseSession(path, threads=threads)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
+        if sess.metadata.rotation != cfg.model.rotation:
+            raise PoselectrError(f"{path} decodes {sess.metadata.rotation} rotations but {checkpoint} "
+                                 f"predicts {cfg.model.rotation} ones; re-export it from the checkpoint")
         backends[name] = sess.infer
     ids = [o.obj_id for o in objects]
     ds = eval_dataset(data, split, ids, cfg.model.input_size, cfg.model.translation, limit)
     return run_parity(backends, lambda: iterate(ds, batch_size), cfg.model.translation,
-                      list(objects), model_points(ds.reader, ids), gates)
+                      list(objects), model_points(ds.reader, ids), gates, cfg.model.rotation)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -34,7 +34,8 @@ class PoseRecord:
     t_gt: np.ndarray
 
 
-def predict(predictor: Predictor, batches: Iterable[dict], translation: str) -> list[PoseRecord]:
+def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
+            rotation: str = "egocentric") -> list[PoseRecord]:
     """Run `predictor` over batches of dataset items and decode the poses.
 
     Args:
@@ -43,11 +44,12 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str) -> 
             `box` (B,3) [px], `R` (B,3,3), `t` (B,3) [m], `scene_id`, `im_id` (B,); numpy or
             torch (converted with np.asarray).
         translation: the model's translation mode.
+        rotation: the model's rotation mode.
     """
     records: list[PoseRecord] = []
     for b in batches:
         out = predictor(_np(b["image"]).astype(np.float32), _np(b["obj_index"]).astype(np.int64))
-        R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation)
+        R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation)
         for i in range(len(R)):
             records.append(PoseRecord(
                 obj_id=int(_np(b["obj_id"])[i]), scene_id=int(_np(b["scene_id"])[i]),

@@ -27,7 +27,58 @@ from __future__ import annotations
 import numpy as np
 
 TRANSLATION_MODES = ("site", "absolute")
+ROTATION_MODES = ("allocentric", "egocentric")
 SITE_DEPTH_UNIT = 0.1  # [m]
+
+
+def ray_rotation(t: np.ndarray) -> np.ndarray:
+    """The rotation taking the optical axis (0, 0, 1) onto the ray through `t`, about their
+    common perpendicular (the smallest such rotation).
+
+    Args:
+        t: (..., 3) points in front of the camera [m].
+
+    Returns:
+        (..., 3, 3) rotations.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    d = t / np.linalg.norm(t, axis=-1, keepdims=True)
+    vx, vy, c = -d[..., 1], d[..., 0], d[..., 2]  # v = z x d, |v| = sin, c = cos
+    zero = np.zeros_like(c)
+    k = np.stack([np.stack([zero, zero, vy], -1), np.stack([zero, zero, -vx], -1),
+                  np.stack([-vy, vx, zero], -1)], -2)
+    return np.eye(3) + k + (k @ k) / (1.0 + c)[..., None, None]
+
+
+def encode_rotation(R: np.ndarray, t: np.ndarray, mode: str = "allocentric") -> np.ndarray:
+    """Rotation [model -> camera] -> the rotation the network regresses.
+
+    ``allocentric`` (GDR-Net, 3D-RCNN): the rotation as seen along the ray to the object,
+    ``ray_rotation(t)^T R``. A crop shows the object from that ray, whatever the crop's place in
+    the frame: the egocentric R of the same crop differs by up to the ray's angle (~30 deg at the
+    border of a 640x480 LINEMOD frame), which the network cannot see. ``egocentric``: R itself
+    (the paper; models exported before this mode existed).
+
+    Args:
+        R: (..., 3, 3) rotations; t: (..., 3) translations [m].
+    """
+    if mode == "egocentric":
+        return np.asarray(R, dtype=np.float64).copy()
+    _check_rotation(mode)
+    return np.swapaxes(ray_rotation(t), -1, -2) @ np.asarray(R, dtype=np.float64)
+
+
+def decode_rotation(R_net: np.ndarray, t: np.ndarray, mode: str = "allocentric") -> np.ndarray:
+    """Inverse of `encode_rotation`: (..., 3, 3) rotations, t (..., 3) [m] (decoded)."""
+    if mode == "egocentric":
+        return np.asarray(R_net, dtype=np.float64).copy()
+    _check_rotation(mode)
+    return ray_rotation(t) @ np.asarray(R_net, dtype=np.float64)
+
+
+def _check_rotation(mode: str) -> None:
+    if mode not in ROTATION_MODES:
+        raise ValueError(f"unknown rotation mode {mode!r}; choose one of {ROTATION_MODES}")
 
 
 def project_to_so3(m: np.ndarray) -> np.ndarray:
@@ -118,7 +169,8 @@ def decode_translation(
 
 
 def decode_pose(
-    out: np.ndarray, K: np.ndarray, box: np.ndarray, mode: str = "site"
+    out: np.ndarray, K: np.ndarray, box: np.ndarray, mode: str = "site",
+    rotation: str = "egocentric",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Network output 12-vectors -> (R, t).
 
@@ -127,6 +179,8 @@ def decode_pose(
         K: (B, 3, 3) or (3, 3) camera matrix [px].
         box: (B, 3) square crop boxes (cx, cy, size) [px].
         mode: translation mode of the model.
+        rotation: rotation mode of the model (allocentric rotations turn along the ray through
+            the decoded translation).
 
     Returns:
         R: (B, 3, 3) rotations; t: (B, 3) translations [m].
@@ -137,7 +191,16 @@ def decode_pose(
     if not np.all(np.isfinite(out)):
         raise ValueError("model output contains NaN or inf; refusing to return it as a pose")
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (out.shape[0], 3, 3))
-    return project_to_so3(out[:, :9]), decode_translation(out[:, 9:], K, box, mode)
+    t = decode_translation(out[:, 9:], K, box, mode)
+    R = project_to_so3(out[:, :9])
+    if rotation != "egocentric":
+        if not np.all(t[:, 2] > 0):
+            # behind the camera there is no ray to turn along; the runtime flags such poses
+            ok = t[:, 2] > 0
+            R[ok] = decode_rotation(R[ok], t[ok], rotation)
+        else:
+            R = decode_rotation(R, t, rotation)
+    return R, t
 
 
 def project_points(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -1,8 +1,9 @@
 """The runtime contract carried inside every exported ONNX file (`metadata_props`).
 
 Export writes it, the runtime reads it: input size, normalization, colour order, translation
-parameterization, objects (ids, names, diameters [m], symmetry, 3D box [m]), the model config and
-the calibration set's hash. One JSON document under the key ``poselectr``.
+and rotation parameterization (files without `rotation` predate it and are egocentric), objects
+(ids, names, diameters [m], symmetry, 3D box [m]), the model config and the calibration set's
+hash. One JSON document under the key ``poselectr``.
 
 Model I/O, fixed by schema version 1:
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
@@ -55,6 +56,7 @@ class ModelMetadata:
     input_size: int
     objects: tuple[ObjectInfo, ...]
     translation: str = "site"
+    rotation: str = "egocentric"
     colour: str = "RGB"
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)

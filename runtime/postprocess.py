@@ -104,7 +104,8 @@ def decode_outputs(
     degenerate = finite & (np.linalg.norm(outputs[:, :9], axis=1) < 1e-12)
     ok = finite & ~degenerate
     if ok.any():
-        R[ok], t[ok] = decode_pose(outputs[ok], K, squares[ok], metadata.translation)
+        R[ok], t[ok] = decode_pose(outputs[ok], K, squares[ok], metadata.translation,
+                                   metadata.rotation)
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):

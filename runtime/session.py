@@ -15,7 +15,7 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.errors import PoselectrError
-from runtime.geometry import TRANSLATION_MODES
+from runtime.geometry import ROTATION_MODES, TRANSLATION_MODES
 from runtime.metadata import (
     INPUT_IMAGE,
     INPUT_OBJECT,
@@ -307,6 +307,8 @@ def _metadata_problems(meta: ModelMetadata) -> list[str]:
         problems.append(f"input_size must be a positive integer, got {meta.input_size!r}")
     if meta.translation not in TRANSLATION_MODES:
         problems.append(f"translation mode {meta.translation!r} is not one of {TRANSLATION_MODES}")
+    if meta.rotation not in ROTATION_MODES:
+        problems.append(f"rotation mode {meta.rotation!r} is not one of {ROTATION_MODES}")
     if meta.colour not in COLOURS:
         problems.append(f"colour {meta.colour!r} is not one of {COLOURS}")
     for key in ("mean", "std"):

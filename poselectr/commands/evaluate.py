@@ -31,7 +31,8 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
     objects = objects_from_checkpoint(ckpt)
     ids = [o.obj_id for o in objects]
     ds = eval_dataset(data, split, ids, cfg.model.input_size, cfg.model.translation, limit)
-    records = predict(torch_predictor(model), iterate(ds, batch_size), cfg.model.translation)
+    records = predict(torch_predictor(model), iterate(ds, batch_size), cfg.model.translation,
+                      cfg.model.rotation)
     return score(records, list(objects), model_points(ds.reader, ids), k), records, objects, cfg
 
 

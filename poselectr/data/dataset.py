@@ -11,8 +11,9 @@ Item (a dict):
 * ``image``: (3, S, S) float32, RGB, normalized with the ImageNet mean/std.
 * ``obj_index``: int64 index into `obj_ids`; ``obj_id``: int64 BOP id.
 * ``R``: (3, 3) float32 rotation; ``t``: (3,) float32 translation [m] (model-to-camera).
-* ``target``: (12,) float32 = R row-major, then `runtime.geometry.encode_translation(t, K, box,
-  mode)`, the exact numbers the network regresses and the runtime decodes.
+* ``target``: (12,) float32 = `runtime.geometry.encode_rotation(R, t, rotation)` row-major, then
+  `encode_translation(t, K, box, mode)`: the exact numbers the network regresses and the runtime
+  decodes.
 * ``K``: (3, 3) float32 camera matrix [px]; ``box``: (3,) float32 crop box (cx, cy, size) [px].
 * ``scene_id``, ``im_id``, ``gt_index``: int64 BOP ids; ``score``: float32 detection score (1
   for ground-truth boxes).
@@ -35,7 +36,7 @@ import torch
 from poselectr.data.augment import ColorAugment
 from poselectr.data.bop import BopReader, Detection, Instance, box_iou, load_detections
 from runtime.errors import PoselectrError
-from runtime.geometry import TRANSLATION_MODES, encode_translation, square_box
+from runtime.geometry import TRANSLATION_MODES, encode_rotation, encode_translation, square_box
 from runtime.preprocess import crop as runtime_crop
 
 _log = logging.getLogger(__name__)
@@ -60,6 +61,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         input_size: crop side S [px] fed to the network.
         train: jitter the boxes and augment colours (else the fixed nominal crop).
         translation: "site" (crop-relative, default) or "absolute"; see runtime.geometry.
+        rotation: "egocentric" or "allocentric": how `target`'s rotation is encoded.
         box: "visib" or "obj": which GT box the crop is built around.
         scale: crop side / box side without jitter.
         scale_jitter: (lo, hi) range of that ratio in training.
@@ -88,6 +90,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         input_size: int = 128,
         train: bool = False,
         translation: str = "site",
+        rotation: str = "egocentric",
         box: str = "visib",
         scale: float = 1.2,
         scale_jitter: tuple[float, float] = (1.0, 1.5),
@@ -112,6 +115,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         self.input_size = int(input_size)
         self.train = bool(train)
         self.translation = translation
+        self.rotation = rotation
         self.box_key = box
         self.scale = float(scale)
         self.scale_jitter = (float(scale_jitter[0]), float(scale_jitter[1]))
@@ -234,7 +238,8 @@ class PoseCropDataset(torch.utils.data.Dataset):
             x = crop.astype(np.float32) * np.float32(1.0 / 255.0)
         x = (x - self._mean) * self._inv_std
         code = encode_translation(inst.t, inst.K, box, self.translation)
-        target = np.concatenate([inst.R.reshape(9), code]).astype(np.float32)
+        rot = encode_rotation(inst.R, inst.t, self.rotation)
+        target = np.concatenate([rot.reshape(9), code]).astype(np.float32)
         det = self.det_boxes[i]
         return {
             "image": torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1))),

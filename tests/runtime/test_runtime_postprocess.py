@@ -29,6 +29,22 @@ def test_site_code_decodes_to_the_pose(helpers):
     assert pose.box == box and np.allclose(pose.crop, sq)
 
 
+def test_allocentric_outputs_turn_along_the_decoded_ray(helpers):
+    from runtime.geometry import encode_rotation
+
+    R = helpers.rotation(0.3, -1.1, 2.0)
+    t = np.array([0.25, -0.1, 0.7])  # well off the optical axis: the two encodings differ
+    box = (500.0, 100.0, 60.0, 50.0)
+    for mode in ("allocentric", "egocentric"):
+        meta = helpers.make_metadata(32, (3, 7), translation="site", rotation=mode)
+        sq = square_box(*box, meta.crop_scale)
+        code = np.concatenate([encode_rotation(R, t, mode).reshape(-1), encode_translation(t, K, sq, "site")])[None]
+        (pose,) = decode_outputs(code, [Detection(7, box, 0.9)], sq[None], K, meta)
+        np.testing.assert_allclose(pose.R, R, atol=1e-9)
+        np.testing.assert_allclose(pose.t, t, atol=1e-12)
+    assert not np.allclose(encode_rotation(R, t, "allocentric"), R, atol=0.05)
+
+
 def test_scaled_rotation_block_projects_to_the_rotation(helpers):
     meta = helpers.make_metadata(translation="absolute")
     R = helpers.rotation(1.0, 0.2, -0.4)

@@ -93,6 +93,9 @@ def test_malformed_metadata(model_factory, helpers, table):
     bad = helpers.make_metadata(translation="polar")
     with pytest.raises(MetadataError, match="translation mode 'polar'"):
         PoseSession(model_factory(table, bad))
+    bad = helpers.make_metadata(rotation="quaternion")
+    with pytest.raises(MetadataError, match="rotation mode 'quaternion'"):
+        PoseSession(model_factory(table, bad))
     bad = helpers.make_metadata(std=(0.2, 0.0, 0.2))
     with pytest.raises(MetadataError, match="std must be positive"):
         PoseSession(model_factory(table, bad))
@@ -125,3 +128,9 @@ def test_infer_refuses_bad_inputs(model_factory, table):
         s.infer(x, np.zeros(3, np.int64))
     with pytest.raises(PoselectrError, match=r"\[0, 1\)"):
         s.infer(x, np.array([0, 1]))
+
+
+def test_files_from_before_the_rotation_field_decode_egocentric(model_factory, helpers, table):
+    d = json.loads(helpers.make_metadata().to_json())
+    del d["rotation"]
+    assert PoseSession(model_factory(table, metadata_json=json.dumps(d))).metadata.rotation == "egocentric"

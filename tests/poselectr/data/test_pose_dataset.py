@@ -12,7 +12,7 @@ import torch
 from poselectr.data.augment import ColorAugment
 from poselectr.data.dataset import IMAGENET_MEAN, IMAGENET_STD, PoseCropDataset, denormalize, worker_init_fn
 from runtime.errors import PoselectrError
-from runtime.geometry import decode_translation, project_points
+from runtime.geometry import decode_rotation, decode_translation, project_points
 
 
 def test_items_have_the_documented_shapes(tiny_root: Path) -> None:
@@ -35,17 +35,41 @@ def test_items_have_the_documented_shapes(tiny_root: Path) -> None:
     assert np.all(per_channel.max(1).values.numpy() <= hi + 1e-5)
 
 
+@pytest.mark.parametrize("rotation", ["egocentric", "allocentric"])
 @pytest.mark.parametrize("mode", ["site", "absolute"])
-def test_target_decodes_back_to_the_pose(tiny_root: Path, mode: str) -> None:
+def test_target_decodes_back_to_the_pose(tiny_root: Path, mode: str, rotation: str) -> None:
     for train in (False, True):
-        ds = PoseCropDataset(tiny_root, "train", input_size=64, translation=mode, train=train, seed=1, min_visib=0.0)
+        ds = PoseCropDataset(tiny_root, "train", input_size=64, translation=mode, rotation=rotation,
+                             train=train, seed=1, min_visib=0.0)
         for i in range(len(ds)):
             item = ds[i]
             tgt = item["target"].double().numpy()
-            R = tgt[:9].reshape(3, 3)
-            assert np.allclose(R, item["R"].double().numpy(), atol=1e-6)
             t = decode_translation(tgt[9:], item["K"].double().numpy(), item["box"].double().numpy(), mode)
             assert np.allclose(t, item["t"].double().numpy(), atol=1e-5)
+            R = decode_rotation(tgt[:9].reshape(3, 3), t, rotation)
+            assert np.allclose(R, item["R"].double().numpy(), atol=1e-5)
+            if rotation == "allocentric" and abs(item["t"][0]) > 0.02:
+                assert not np.allclose(tgt[:9].reshape(3, 3), item["R"].double().numpy(), atol=1e-3)
+
+
+def test_crops_are_the_runtime_crops_pixel_for_pixel(tiny_root: Path) -> None:
+    """Training crops are what the deployed runtime feeds the network for the same box: same
+    colour order (RGB from BGR frames), same resampling, same normalization."""
+    import cv2
+
+    from runtime.metadata import ModelMetadata, ObjectInfo
+    from runtime.preprocess import Preprocessor
+
+    ds = PoseCropDataset(tiny_root, "train", input_size=64, min_visib=0.0)
+    meta = ModelMetadata(input_size=64, objects=(ObjectInfo(1, "x", 0.1, False, (0, 0, 0), (1, 1, 1)),))
+    pre = Preprocessor(meta)
+    for i in range(min(len(ds), 6)):
+        inst = ds.instances[i]
+        frame = cv2.imread(str(inst.rgb_path), cv2.IMREAD_COLOR)
+        batch, squares, _ = pre(frame, [tuple(float(v) for v in inst.bbox_visib)])
+        item = ds[i]
+        np.testing.assert_allclose(squares[0], item["box"].numpy(), atol=1e-4)
+        np.testing.assert_allclose(batch[0], item["image"].numpy(), atol=1e-5)
 
 
 def test_crop_is_centred_on_the_object(tiny_root: Path) -> None:
