@@ -1,4 +1,5 @@
-"""The paper's pose loss: eta1 * mean ||R_hat - R||_F^2 + eta2 * mean ||t_hat - t||^2."""
+"""Pose losses: the paper's eta1 * mean ||R_hat - R||_F^2 + eta2 * mean ||t_hat - t||^2 (`--loss paper`)
+and a symmetry-aware point-matching loss (`--loss pm`)."""
 
 from __future__ import annotations
 
@@ -25,3 +26,90 @@ def pose_loss(
     trans = (pred[:, 9:] - target[:, 9:]).pow(2).sum(dim=1).mean()
     loss = eta_rotation * rot + eta_translation * trans
     return loss, {"loss_rot": rot.detach(), "loss_trans": trans.detach()}
+
+
+LOSSES = ("pm", "paper")
+
+
+class PointMatchingLoss(torch.nn.Module):
+    """Symmetry-aware point matching, in fractions of the object's diameter (ADD's own unit).
+
+    rotation: mean over model points x of |R_hat x - R S x|_1, minimised over the object's
+    symmetry transforms S (a symmetric object's ambiguous target costs nothing); R_hat is the raw
+    3x3 output (SVD projection comes after the network, as in deployment) and R the rotation in
+    the model's encoding (`runtime.geometry.encode_rotation`: allocentric or egocentric). translation:
+    |t_hat - t*|_1 with t_hat decoded from the codes with K and the crop box and t* the ground
+    truth moved by the chosen symmetry's offset. Both are divided by the diameter, so a depth
+    error counts exactly as much as the point error ADD would charge for it: under the paper's
+    loss the depth code's term ended 30x smaller than the rotation term.
+
+    Args:
+        points: (O, M, 3) model points [m] per object index.
+        sym_R: (O, S, 3, 3) symmetry rotations per object (padded with the identity).
+        sym_t: (O, S, 3) symmetry translations [m] (padded with zeros).
+        diameters: (O,) [m].
+        translation: the model's translation mode ("site" or "absolute").
+    """
+
+    def __init__(self, points: torch.Tensor, sym_R: torch.Tensor, sym_t: torch.Tensor,
+                 diameters: torch.Tensor, translation: str = "site") -> None:
+        super().__init__()
+        self.register_buffer("points", points.float())
+        self.register_buffer("sym_R", sym_R.float())
+        self.register_buffer("sym_t", sym_t.float())
+        self.register_buffer("diameters", diameters.float())
+        self.translation = translation
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                obj_index: torch.Tensor, K: torch.Tensor, box: torch.Tensor, eta_rotation: float = 1.0,
+                eta_translation: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Loss of (B, 12) outputs against the dataset's (B, 12) `target` (its 9 rotation
+        entries), the true R (B, 3, 3) (egocentric) and t (B, 3) [m]; K (B, 3, 3) [px], box
+        (B, 3) [px]; obj_index (B,). Returns the scalar and its two terms (detached)."""
+        from poselectr.geometry import decode_translation_torch
+
+        pred = pred.float()
+        b = pred.shape[0]
+        P = self.points[obj_index]  # (B, M, 3)
+        d = self.diameters[obj_index]  # (B,)
+        R_hat = pred[:, :9].reshape(b, 3, 3)
+        est = P @ R_hat.transpose(1, 2)  # (B, M, 3)
+        R_net = target[:, :9].float().reshape(b, 3, 3)
+        R_sym = R_net.unsqueeze(1) @ self.sym_R[obj_index]  # (B, S, 3, 3)
+        gt = P.unsqueeze(1) @ R_sym.transpose(2, 3)  # (B, S, M, 3)
+        per_sym = (est.unsqueeze(1) - gt).abs().sum(-1).mean(-1)  # (B, S)
+        best = per_sym.detach().argmin(dim=1)
+        rows = torch.arange(b, device=pred.device)
+        rot = (per_sym[rows, best] / d).mean()
+        t_star = t.float() + (R.float() @ self.sym_t[obj_index][rows, best].unsqueeze(-1)).squeeze(-1)
+        t_hat = decode_translation_torch(pred[:, 9:], K.float(), box.float(), self.translation)
+        trans = ((t_hat - t_star).abs().sum(-1) / d).mean()
+        loss = eta_rotation * rot + eta_translation * trans
+        return loss, {"loss_rot": rot.detach(), "loss_trans": trans.detach()}
+
+
+def point_matching_loss(points: dict[int, "np.ndarray"], symmetries: dict[int, tuple],
+                        diameters: dict[int, float], obj_ids: list[int], translation: str,
+                        n_points: int = 256) -> PointMatchingLoss:
+    """Build the loss for the objects `obj_ids` (obj_index order).
+
+    Args:
+        points: obj_id -> (m, 3) model points [m] (a fixed subset of n_points is used).
+        symmetries: obj_id -> (R (S, 3, 3), t (S, 3) [m]) from `poselectr.symmetry`.
+        diameters: obj_id -> diameter [m].
+    """
+    import numpy as np
+
+    S = max(len(symmetries[o][0]) for o in obj_ids)
+    P, SR, ST = [], [], []
+    for o in obj_ids:
+        pts = np.asarray(points[o], dtype=np.float64)
+        idx = np.random.default_rng(0).choice(len(pts), size=n_points, replace=len(pts) < n_points)
+        P.append(pts[idx])
+        Rs, ts = symmetries[o]
+        pad = S - len(Rs)
+        SR.append(np.concatenate([Rs, np.repeat(np.eye(3)[None], pad, 0)]))
+        ST.append(np.concatenate([ts, np.zeros((pad, 3))]))
+    return PointMatchingLoss(torch.tensor(np.stack(P)), torch.tensor(np.stack(SR)),
+                             torch.tensor(np.stack(ST)),
+                             torch.tensor([float(diameters[o]) for o in obj_ids]), translation)

@@ -1,0 +1,123 @@
+"""Both losses: each term answers to its own error, and the point-matching loss forgives exactly
+the object's symmetries."""
+
+import numpy as np
+import pytest
+import torch
+
+from poselectr.geometry import decode_translation_torch
+from poselectr.losses import point_matching_loss, pose_loss
+from poselectr.symmetry import axis_angle_matrix, symmetry_transforms
+from runtime.geometry import decode_translation, encode_translation
+
+K = torch.tensor([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _target(R, t, box):
+    code = encode_translation(t.numpy(), K.numpy(), box.numpy(), "site")
+    return torch.cat([R.reshape(9), torch.tensor(code)]).float()
+
+
+def test_paper_loss_terms():
+    R, t, box = torch.eye(3, dtype=torch.float64), torch.tensor([0.02, -0.01, 0.6]), torch.tensor([340.0, 230.0, 90.0])
+    target = _target(R, t.double(), box.double())[None]
+    pred = target.clone()
+    pred[0, 11] += 0.5  # depth code only
+    loss, parts = pose_loss(pred, target, 1.0, 2.0)
+    assert parts["loss_rot"] == 0 and parts["loss_trans"] == pytest.approx(0.25)
+    assert loss == pytest.approx(0.5)
+    pred = target.clone()
+    pred[0, 0] -= 1.0  # one rotation entry
+    loss, parts = pose_loss(pred, target, 3.0, 1.0)
+    assert parts["loss_rot"] == pytest.approx(1.0) and loss == pytest.approx(3.0)
+
+
+def _pm(symmetric: bool):
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.05, 0.05, size=(500, 3))
+    sym = symmetry_transforms([(np.array([0, 0, 1.0]), np.zeros(3))], []) if symmetric else \
+        (np.eye(3)[None], np.zeros((1, 3)))
+    return point_matching_loss({1: pts}, {1: sym}, {1: 0.1}, [1], "site", n_points=256)
+
+
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_pm_loss_forgives_only_the_symmetry(symmetric):
+    loss_fn = _pm(symmetric)
+    R = torch.tensor(axis_angle_matrix([0.3, 0.5, 0.8], 1.1), dtype=torch.float64)
+    t = torch.tensor([0.03, 0.01, 0.7], dtype=torch.float64)
+    box = torch.tensor([350.0, 250.0, 100.0], dtype=torch.float64)
+    spin = torch.tensor(axis_angle_matrix([0, 0, 1.0], 2 * np.pi * 10 / 64))  # a step of the symmetry
+    target = _target(R, t, box)[None]
+    args = (target, R[None].float(), t[None].float(), torch.zeros(1, dtype=torch.long), K[None].float(),
+            box[None].float())
+    exact, parts = loss_fn(target, *args)
+    assert exact.item() < 1e-4
+    spun, parts = loss_fn(_target(R @ spin, t, box)[None], *args)
+    if symmetric:
+        assert spun.item() < 1e-4
+    else:
+        assert parts["loss_rot"].item() > 0.05 and parts["loss_trans"].item() < 1e-4
+
+
+def test_pm_translation_term_is_metric_in_diameters():
+    loss_fn = _pm(False)
+    R = torch.eye(3, dtype=torch.float64)
+    t = torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)
+    box = torch.tensor([325.3, 242.0, 100.0], dtype=torch.float64)
+    pred = _target(R, t + torch.tensor([0.0, 0.0, 0.02], dtype=torch.float64), box)[None]  # 2 cm deeper
+    _, parts = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(), torch.zeros(1, dtype=torch.long),
+                       K[None].float(), box[None].float())
+    assert parts["loss_trans"].item() == pytest.approx(0.2, rel=1e-3)  # 0.02 m / 0.1 m diameter
+    assert parts["loss_rot"].item() < 1e-6
+
+
+def test_pm_gradient_reaches_the_depth_code():
+    loss_fn = _pm(False)
+    R, t = torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)
+    box = torch.tensor([325.3, 242.0, 100.0], dtype=torch.float64)
+    pred = _target(R, t, box)[None].clone()
+    pred[0, 11] += 0.1
+    pred.requires_grad_(True)
+    loss, _ = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(), torch.zeros(1, dtype=torch.long),
+                      K[None].float(), box[None].float())
+    loss.backward()
+    assert pred.grad[0, 11] > 0 and pred.grad[0, :9].abs().max() < 1e-6
+
+
+def test_torch_decode_matches_runtime_decode():
+    rng = np.random.default_rng(1)
+    code = rng.normal(size=(5, 3)) * 0.2 + [0, 0, 1.0]
+    box = np.c_[rng.uniform(100, 500, 5), rng.uniform(100, 400, 5), rng.uniform(40, 200, 5)]
+    Ks = np.repeat(K.numpy()[None], 5, 0)
+    ref = decode_translation(code, Ks, box, "site")
+    got = decode_translation_torch(torch.tensor(code), torch.tensor(Ks), torch.tensor(box), "site")
+    np.testing.assert_allclose(got.numpy(), ref, atol=1e-9)
+
+
+def test_allocentric_rotation_round_trip_and_what_it_means():
+    from runtime.geometry import decode_pose, decode_rotation, encode_rotation, ray_rotation
+
+    rng = np.random.default_rng(2)
+    t = np.c_[rng.uniform(-0.3, 0.3, 6), rng.uniform(-0.2, 0.2, 6), rng.uniform(0.4, 1.0, 6)]
+    R = np.stack([axis_angle_matrix(rng.normal(size=3), rng.uniform(0, 3)) for _ in range(6)])
+    ray = ray_rotation(t)
+    np.testing.assert_allclose(ray[..., 2], t / np.linalg.norm(t, axis=1, keepdims=True), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(ray), 1.0, atol=1e-12)
+    allo = encode_rotation(R, t, "allocentric")
+    np.testing.assert_allclose(decode_rotation(allo, t, "allocentric"), R, atol=1e-12)
+    # On the optical axis both encodings agree; off it they differ by the ray's angle.
+    on_axis = np.array([0.0, 0.0, 0.7])
+    np.testing.assert_allclose(encode_rotation(R[0], on_axis), R[0], atol=1e-12)
+    # The same crop appearance (same allocentric rotation) at two places: two egocentric rotations.
+    left, right = np.array([-0.2, 0.0, 0.6]), np.array([0.2, 0.0, 0.6])
+    a, b = decode_rotation(allo[0], left), decode_rotation(allo[0], right)
+    angle = np.degrees(np.arccos((np.trace(a.T @ b) - 1) / 2))
+    assert angle == pytest.approx(2 * np.degrees(np.arctan(0.2 / 0.6)), abs=1e-6)
+    # decode_pose turns allocentric outputs along the decoded translation's ray.
+    Kn = K.numpy()
+    box = np.array([[400.0, 260.0, 120.0]])
+    code = encode_translation(right, Kn, box[0], "site")
+    out = np.concatenate([encode_rotation(R[1], right).ravel(), code])[None]
+    R_dec, t_dec = decode_pose(out, Kn, box, "site", "allocentric")
+    np.testing.assert_allclose(t_dec[0], right, atol=1e-9)
+    np.testing.assert_allclose(R_dec[0], R[1], atol=1e-9)
