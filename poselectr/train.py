@@ -22,9 +22,9 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from poselectr.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
-from poselectr.config import Config
+from poselectr.config import DEFAULT_FREEZE, Config
 from poselectr.evaluate import predict, score
-from poselectr.losses import pose_loss
+from poselectr.losses import point_matching_loss, pose_loss
 from poselectr.models import build_model
 from runtime.errors import PoselectrError
 
@@ -34,13 +34,18 @@ log = logging.getLogger("poselectr.train")
 class EpochOrder(Sampler[int]):
     """A permutation seeded by (seed, epoch), sharded for DDP, resumable from a batch offset."""
 
-    def __init__(self, n: int, seed: int, batch_size: int, rank: int = 0, world: int = 1) -> None:
+    def __init__(self, n: int, seed: int, batch_size: int, rank: int = 0, world: int = 1,
+                 shuffle: bool = True) -> None:
         self.n, self.seed, self.batch_size, self.rank, self.world = n, seed, batch_size, rank, world
+        self.shuffle = shuffle  # an online set is fresh scenes in any order: read it in order
         self.epoch = 0
         self.skip_batches = 0
 
     def order(self) -> np.ndarray:
-        perm = np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
+        if not self.shuffle:
+            perm = np.arange(self.n)
+        else:
+            perm = np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
         per_rank = len(perm) // self.world
         return perm[self.rank * per_rank:(self.rank + 1) * per_rank]
 
@@ -74,7 +79,8 @@ def _init_distributed() -> None:
 def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
           resume: bool = False, threads: int | None = None, checkpoint_every: int = 0,
           time_budget_s: float = 0.0, progress: bool = True,
-          backbone_weights: str | Path | None = None) -> TrainResult:
+          backbone_weights: str | Path | None = None,
+          symmetries: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> TrainResult:
     """Train `cfg` on `train_set`, validating on `val_set` after each epoch.
 
     Args:
@@ -87,7 +93,10 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         resume: continue from `out_dir/last.pt`.
         checkpoint_every: also checkpoint every N steps inside an epoch (0: end of epoch only).
         time_budget_s: stop cleanly (checkpoint written) once this much wall time is spent.
-        backbone_weights: torchvision ImageNet weights to start the backbone from.
+        backbone_weights: ImageNet weights to start the backbone from: a torchvision ResNet
+            state dict, or for EfficientNet-Lite0 its .pth ("default": the installed wheel's).
+        symmetries: obj_id -> (R (S, 3, 3), t (S, 3) [m]) symmetry transforms for the `pm` loss
+            (`poselectr.symmetry.symmetry_transforms`); None: no object is symmetric.
     """
     _init_distributed()
     rank, world = _dist_info()
@@ -100,13 +109,23 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
 
     model = build_model(cfg.model)
     if backbone_weights and not resume:
-        from poselectr.models.resnet import load_torchvision_weights
-
-        load_torchvision_weights(model.backbone, backbone_weights)
+        load_backbone_weights(model, cfg, backbone_weights)
+    freeze = tc.backbone_freeze if tc.backbone_freeze >= 0 else DEFAULT_FREEZE.get(cfg.model.backbone, 0)
+    if freeze:
+        if not hasattr(model.backbone, "freeze"):
+            raise PoselectrError(f"--freeze applies to EfficientNet-Lite backbones, not {cfg.model.backbone}")
+        model.backbone.freeze(freeze)
     if tc.channels_last:
         model = model.to(memory_format=torch.channels_last)
+    loss_fn = None
+    if tc.loss.kind == "pm":
+        diam = {o.obj_id: o.diameter for o in objects}
+        ids = [o.obj_id for o in objects]
+        sym = {o: (symmetries or {}).get(o, (np.eye(3)[None], np.zeros((1, 3)))) for o in ids}
+        loss_fn = point_matching_loss(points, sym, diam, ids, cfg.model.translation)
     # fused: one kernel for all parameters; the per-tensor loop cost ~10% of a CPU step.
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=tc.lr,
+                           weight_decay=tc.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tc.lr_decay)
     start_epoch, start_step, history = 0, 0, []
     resumed_sums: dict | None = None
@@ -137,7 +156,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
 
     from poselectr.data.dataset import worker_init_fn
 
-    sampler = EpochOrder(len(train_set), tc.seed, tc.batch_size, rank, world)
+    sampler = EpochOrder(len(train_set), tc.seed, tc.batch_size, rank, world,
+                         shuffle=not getattr(train_set, "ordered", False))
     # Workers are re-created each epoch (not persistent) so they pick up set_epoch.
     loader = DataLoader(train_set, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
                         num_workers=tc.num_workers, persistent_workers=False,
@@ -185,8 +205,13 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
                 images = images.contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
                 pred = ddp_model(images, batch["obj_index"])
-            loss, parts = pose_loss(pred.float(), batch["target"].float(),
-                                    tc.loss.eta_rotation, tc.loss.eta_translation)
+            if loss_fn is None:
+                loss, parts = pose_loss(pred.float(), batch["target"].float(),
+                                        tc.loss.eta_rotation, tc.loss.eta_translation)
+            else:
+                loss, parts = loss_fn(pred, batch["target"], batch["R"], batch["t"], batch["obj_index"],
+                                      batch["K"], batch["box"], tc.loss.eta_rotation,
+                                      tc.loss.eta_translation)
             if not torch.isfinite(loss):
                 raise RuntimeError(f"loss became {loss.item()} at epoch {epoch + 1} step {step}; "
                                    "lower --lr")
@@ -250,6 +275,22 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     return TrainResult(best, len(history), history, out / "best.pt")
 
 
+def load_backbone_weights(model, cfg: Config, weights: str | Path) -> None:
+    """ImageNet weights into the backbone: "default" (the installed Lite0 wheel's, for
+    EfficientNet-Lite0), a Lite0 .pth, or a torchvision ResNet state dict."""
+    if cfg.model.backbone == "efficientnet_lite0":
+        from poselectr.models.efficientnet import load_lite0_weights
+
+        load_lite0_weights(model.backbone, None if str(weights) == "default" else weights)
+        return
+    if str(weights) == "default":
+        raise PoselectrError(f"no default ImageNet weights for {cfg.model.backbone}; pass "
+                             "--backbone-weights FILE (a torchvision state dict) or none")
+    from poselectr.models.resnet import load_torchvision_weights
+
+    load_torchvision_weights(model.backbone, weights)
+
+
 def write_metrics(path: Path, history: list[dict]) -> None:
     """metrics.jsonl, one line per epoch, rewritten whole from the checkpoint's history
     (atomically), so a killed and resumed run logs each epoch exactly once."""
@@ -267,7 +308,7 @@ def deployable(snapshot: dict) -> dict:
 def validate(model, dataset, objects, points, cfg: Config, batch_size: int = 64) -> dict:
     """Mean validation metrics (fp32, eval mode) over `dataset`."""
     summary = score(predict(torch_predictor(model), iterate(dataset, batch_size),
-                            cfg.model.translation), objects, points)
+                            cfg.model.translation, cfg.model.rotation), objects, points)
     model.train()
     return summary["mean"]
 

@@ -166,7 +166,7 @@ class _Worker:
         gts, infos = [], []
         for gt_idx, p in enumerate(spec.objects):
             visible = out.ids == gt_idx + 1
-            if _isolated_inside(gt_idx, boxes, W, H):
+            if isolated_inside(gt_idx, boxes, W, H):
                 # Nothing else projects onto its box and it is inside the frame, so the visible
                 # mask is the whole silhouette: the extra render would give the same pixels.
                 full, offset = visible, (0, 0)
@@ -181,7 +181,7 @@ class _Worker:
         return gts, infos
 
 
-def _isolated_inside(i: int, boxes: list[tuple[float, float, float, float]], width: int, height: int) -> bool:
+def isolated_inside(i: int, boxes: list[tuple[float, float, float, float]], width: int, height: int) -> bool:
     x0, y0, x1, y1 = boxes[i]
     if x0 < 0 or y0 < 0 or x1 > width - 1 or y1 > height - 1:
         return False

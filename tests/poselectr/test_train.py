@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -79,3 +80,50 @@ def test_torchrun_two_cpu_processes(small_bop, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     h = _history(out)
     assert len(h) == 1 and h[0]["epoch"] == 1
+
+
+def test_early_stopping_and_lr_decay(small_bop, tmp_path, monkeypatch):
+    import poselectr.train as train_mod
+
+    scores = iter([10.0, 12.0, 11.0, 9.0, 30.0, 30.0])  # best at epoch 2, then 2 epochs worse
+    monkeypatch.setattr(train_mod, "validate", lambda *a, **k: {
+        "add_or_adds": next(scores), "rot_err_deg_median": 1.0, "trans_err_mm_median": 1.0})
+    out = tmp_path / "run"
+    i = TRAIN.index("--patience")
+    flags = TRAIN[:i] + TRAIN[i + 2:]
+    assert main([*flags, "--data", str(small_bop), "--out", str(out), "--epochs", "6",
+                 "--patience", "2", "--lr", "1e-3", "--lr-decay", "0.5"]) == 0
+    h = _history(out)
+    assert [e["epoch"] for e in h] == [1, 2, 3, 4]  # stopped: epochs 3 and 4 did not beat 12
+    assert [e["lr"] for e in h] == pytest.approx([1e-3, 5e-4, 2.5e-4, 1.25e-4])
+    assert load_checkpoint(out / "best.pt")["epoch"] == 2
+
+
+def test_frozen_backbone_blocks_do_not_change(small_bop, tmp_path):
+    out = tmp_path / "run"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out), "--epochs", "1", "--freeze", "4"]) == 0
+    from poselectr.models.efficientnet import EfficientNetLite, load_lite0_weights
+
+    ref = EfficientNetLite()
+    load_lite0_weights(ref)
+    trained = load_checkpoint(out / "last.pt")["model"]
+    for k, v in ref.state_dict().items():
+        if k.startswith(("_conv_stem", "_bn0", "_blocks.0.", "_blocks.3.")):
+            assert torch.equal(trained[f"backbone.{k}"], v), k  # weights and BN statistics kept
+    assert not torch.equal(trained["backbone._blocks.4._project_conv.weight"],
+                           ref.state_dict()["_blocks.4._project_conv.weight"])
+
+
+def test_epoch_order_shards_disjoint_halves_and_resumes_mid_epoch():
+    from poselectr.train import EpochOrder
+
+    a, b = EpochOrder(20, 3, 4, rank=0, world=2), EpochOrder(20, 3, 4, rank=1, world=2)
+    oa, ob = a.order(), b.order()
+    assert len(oa) == len(ob) == 10 and not set(oa) & set(ob)  # n/2 samples each, no overlap
+    assert sorted([*oa, *ob]) == list(range(20))
+    a.epoch = 1
+    assert not np.array_equal(a.order(), oa)  # a new permutation every epoch
+    a.skip_batches = 2
+    assert list(a) == a.order()[8:].tolist()  # resume after 2 batches of 4
+    ordered = EpochOrder(10, 3, 4, shuffle=False)
+    assert list(ordered) == list(range(10))  # online sets are read in order

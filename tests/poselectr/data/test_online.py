@@ -1,0 +1,115 @@
+"""Online crops: the pixels the runtime would cut from the same frame, labels that match the
+image, seeded items, and the trainer reading them."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from poselectr.data import online
+from poselectr.data.dataset import denormalize
+from poselectr.data.objects import builtin_objects
+from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
+from poselectr.data.render import Light, Placement
+from poselectr.data.scenes import SceneParams
+from poselectr.data.synth import scaled_linemod_k
+from runtime.geometry import decode_translation, encode_rotation, square_box
+from runtime.metadata import ModelMetadata, ObjectInfo
+from runtime.preprocess import Preprocessor, crop
+
+K = np.array(scaled_linemod_k(320, 240))
+
+
+def _dataset(**kw):
+    args = dict(length=12, K=K, width=320, height=240, objects_per_image=2, augment=False,
+                scene=SceneParams(occluder_prob=0.5), seed=5)
+    args.update(kw)
+    return OnlineCropDataset(builtin_objects(["block", "ell", "mug"]), [4, 2, 9], **args)
+
+
+def test_crops_are_the_runtime_crops_of_the_rendered_frame():
+    ds = _dataset(scale_jitter=(1.2, 1.2), shift_jitter=0.0, scene=SceneParams(occluder_prob=0.0),
+                  occluders=False)
+    meta = ModelMetadata(input_size=128, objects=(ObjectInfo(1, "x", 0.1, False, (0, 0, 0), (1, 1, 1)),))
+    pre = Preprocessor(meta)
+    for i in range(6):
+        item = ds[i]
+        frame_rgb = ds._scene["rgb"]
+        # An id render of the same objects gives the visible box (they hide each other).
+        visible = ds._renderer.render(K, ds._scene["objects"], np.zeros_like(frame_rgb), Light(),
+                                      [k + 1 for k in range(len(ds._scene["objects"]))]).ids
+        slot = int(item["gt_index"])
+        ys, xs = np.nonzero(visible == slot + 1)
+        bbox = (xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min())
+        np.testing.assert_allclose(item["box"].numpy(), square_box(*bbox, 1.2), atol=1e-4)
+        # The runtime gets BGR frames and (x, y, w, h) boxes, and must give the same network input.
+        batch, squares, _ = pre(np.ascontiguousarray(frame_rgb[..., ::-1]), [bbox])
+        np.testing.assert_allclose(squares[0], item["box"].numpy(), atol=1e-4)
+        np.testing.assert_allclose(batch[0], item["image"].numpy(), atol=1e-5)
+
+
+def test_labels_match_the_image(monkeypatch):
+    # Black backgrounds and no occluders: the crop's lit pixels are the object's own silhouette.
+    monkeypatch.setattr(online, "random_background", lambda rng, w, h: np.zeros((h, w, 3), np.uint8))
+    ds = _dataset(objects_per_image=1, scene=SceneParams(occluder_prob=0.0), occluders=False,
+                  scale_jitter=(1.1, 1.4), shift_jitter=0.1)
+    for i in range(6):
+        item = ds[i]
+        box, R, t = item["box"].numpy().astype(np.float64), item["R"].numpy(), item["t"].numpy()
+        code = item["target"].numpy()[9:]
+        np.testing.assert_allclose(decode_translation(code, K, box, "site"), t, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(item["target"].numpy()[:9], encode_rotation(R, t).ravel(), atol=1e-5)
+        # Re-render the labelled pose alone and cut the same box out of it.
+        mask, (ox, oy) = ds._renderer.full_mask(K, Placement(int(item["obj_index"]), R.astype(np.float64), t.astype(np.float64)))
+        full = np.zeros((240, 320), np.uint8)
+        h, w = mask.shape
+        x0, y0 = max(ox, 0), max(oy, 0)
+        x1, y1 = min(ox + w, 320), min(oy + h, 240)
+        full[y0:y1, x0:x1] = mask[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
+        label = crop(full * 255, box, 128) > 127
+        lit = denormalize(item["image"]).astype(int).sum(-1) > 6
+        iou = (label & lit).sum() / max((label | lit).sum(), 1)
+        assert iou > 0.9, (i, iou)
+
+
+def test_items_are_seeded_and_epochs_differ():
+    a, b = _dataset(), _dataset()
+    for i in (0, 5, 3):
+        torch.testing.assert_close(a[i]["image"], b[i]["image"])
+    first = a[0]["image"].clone()
+    a.set_epoch(1)
+    assert not torch.equal(a[0]["image"], first)
+    c = _dataset(seed=6)
+    assert not torch.equal(c[0]["image"], first)
+
+
+def test_reuse_cuts_each_object_twice_with_its_own_jitter():
+    ds = _dataset(crops_per_object=2, shift_jitter=0.15)
+    i0, i1 = ds[0], ds[1]
+    assert int(i0["obj_index"]) == int(i1["obj_index"]) and torch.equal(i0["R"], i1["R"])
+    assert not torch.equal(i0["box"], i1["box"])
+    assert int(ds[2]["scene_id"]) == 0 and int(ds[4]["scene_id"]) == 1
+
+
+def test_dataset_meshes_and_scene_distribution_of_a_synth_root(small_bop):
+    ids, meshes = dataset_meshes(small_bop)
+    info = json.loads((small_bop / "synth_info.json").read_text())
+    assert ids == [o["obj_id"] for o in info["objects"]] and [m.name for m in meshes] == ["block", "can", "ell"]
+    params, K_root, w, h, per_image = scene_distribution(small_bop)
+    assert (w, h, per_image) == (320, 240, 2)
+    np.testing.assert_allclose(K_root, K)
+
+
+def test_online_training_through_the_cli(small_bop, tmp_path):
+    from poselectr.checkpoint import load_checkpoint
+    from poselectr.cli import main
+
+    out = tmp_path / "run"
+    args = ["train", "--data", str(small_bop), "--online", "16", "--epochs", "1", "--batch-size", "4",
+            "--workers", "0", "--threads", "1", "--no-progress", "--val-limit", "8", "--patience", "0",
+            "--backbone", "efficientnet_lite0", "--out", str(out)]
+    assert main(args) == 0
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["config_obj"].train.loss.kind == "pm" and ck["config_obj"].model.backbone == "efficientnet_lite0"
+    assert len(ck["history"]) == 1 and np.isfinite(ck["history"][0]["loss"])
