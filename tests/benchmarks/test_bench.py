@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -77,6 +78,10 @@ def test_backend_rows(report):
         assert r["rss_peak_mb"] >= r["rss_after_import_mb"] > 0
         assert "accuracy_add_s_0.1d" in r
     assert rows[("torch-fp32", 1, 1)]["ratio_vs_torch"] == pytest.approx(1.0)
+    for r in rows.values():  # the ratio is this backend's time over torch's, paired per round
+        torch_row = rows[("torch-fp32", r["threads"], r["batch"])]
+        rounds = [x / y for x, y in zip(r["latency_ms"]["round_medians"], torch_row["latency_ms"]["round_medians"])]
+        assert r["ratio_vs_torch"] == pytest.approx(float(np.median(rounds)))
     assert rows[("ort-fp32", 1, 1)]["ratio_vs_ort_fp32"] == pytest.approx(1.0)
     # the runtime backends never import torch: their processes stay far below torch's RSS
     assert rows[("ort-int8", 1, 1)]["rss_after_import_mb"] < rows[("torch-fp32", 1, 1)]["rss_after_import_mb"]
@@ -115,7 +120,19 @@ def test_efficiency_probe_and_targets(report):
     for t in rep["targets"]:
         assert set(t) >= {"value", "goal", "met", "threads", "batch"}
         assert t["threads"] == 1  # only one thread count measured
-        assert t["met"] in (True, False)
+        better, goal = t["goal"].split()
+        expect = t["value"] <= float(goal) if better == "<=" else t["value"] >= float(goal)
+        assert t["met"] is expect, t  # met says what the value and the goal say
+
+
+def test_paired_ratio_is_a_over_b_per_round():
+    from poselectr.commands.bench import paired_ratio
+
+    a = {"round_medians": [2.0, 4.0, 3.0]}
+    b = {"round_medians": [1.0, 1.0, 2.0]}
+    assert paired_ratio(a, b) == pytest.approx(2.0)  # median of 2, 4, 1.5
+    assert paired_ratio(b, a) == pytest.approx(0.5)
+    assert paired_ratio(a, {"round_medians": []}) is None
 
 
 def test_end_to_end(report):

@@ -177,15 +177,23 @@ def test_build_from_image_folder_uses_runtime_preprocessing(tmp_path: Path) -> N
 
 
 def test_build_with_boxes(tmp_path: Path) -> None:
-    imgs = _frames(tmp_path / "frames", 4)
+    # Gradient frames (blue = 3 x, green = 5 y): a crop's centre pixel tells where it was cut.
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    ys, xs = np.mgrid[0:48, 0:64]
+    for i in range(4):
+        img = np.stack([3 * xs, 5 * ys, np.full_like(xs, 20 + 40 * i)], -1).astype(np.uint8)
+        cv2.imwrite(str(folder / f"frame_{i}.png"), img)
     boxes = BoxSchedule({
         0: [Detection(7, (10.0, 10.0, 20.0, 20.0)), Detection(3, (30.0, 5.0, 16.0, 24.0))],
         2: [Detection(3, (0.0, 0.0, 64.0, 48.0))],
     })
-    cs = build_from_source(tmp_path / "frames", tmp_path / "calib", META, boxes=boxes)
+    cs = build_from_source(folder, tmp_path / "calib", META, boxes=boxes)
     assert cs.obj_index.tolist() == [1, 0, 0]  # model indices of objects 7, 3, 3
-    assert np.allclose(cs.images[0, :, S // 2, S // 2], _normalized_rgb(imgs[0][0, 0]), atol=1e-5)
-    assert np.allclose(cs.images[2, :, S // 2, S // 2], _normalized_rgb(imgs[2][0, 0]), atol=1e-5)
+    # box centres (20, 20), (38, 17) in frame 0 and (32, 24) in frame 2
+    for k, (cx, cy, red) in enumerate([(20, 20, 20), (38, 17, 20), (32, 24, 100)]):
+        want = _normalized_rgb(np.array([3 * cx, 5 * cy, red], np.uint8))
+        assert np.allclose(cs.images[k, :, S // 2, S // 2], want, atol=1e-5), k
     assert "3 detection crops" in cs.source
     with pytest.raises(CalibrationSetError, match="no crops"):
         build_from_source(tmp_path / "frames", tmp_path / "none", META,

@@ -41,3 +41,38 @@ def test_falls_back_worst_nodes_until_within_budget(tmp_path):
     assert len(res.fell_back) >= n_convs - 10 and len(res.trials) >= 2
     assert _float_convs(tmp_path / "m.int8.onnx") >= n_convs - 10
     assert res.trials[0]["accuracy"] < 50.0  # the first, fully quantized attempt was over budget
+
+
+def test_the_worst_nodes_fall_back_first(tmp_path, monkeypatch):
+    import export.accuracy_aware as aa
+    from export.accuracy_aware import rank_by_quantization_error
+    from export.quantize import default_float_nodes, quantize_int8
+
+    cfg = make_config("edge", input_size=64, dim=32, heads=2, head_hidden=32)
+    torch.manual_seed(1)
+    meta = ModelMetadata(input_size=64, objects=(ObjectInfo(1, "a", 0.1, False, (0,) * 3, (1,) * 3),))
+    fp32 = tmp_path / "m.onnx"
+    export_onnx(build_model(cfg.model).eval(), meta, fp32)
+    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    idx = np.zeros(8, np.int64)
+    full = tmp_path / "full.int8.onnx"
+    quantize_int8(fp32, full, imgs, idx, "minmax", list(default_float_nodes(fp32)))
+    ranking = rank_by_quantization_error(fp32, full, imgs, idx)
+    sqnr = [s for _, s in ranking]
+    assert len(ranking) >= 4 and sqnr == sorted(sqnr)  # worst (lowest SQNR) first
+    worst = [n for n, _ in ranking[:4]]
+
+    kept_float: list[list[str]] = []  # what each quantization the loop ran was told to exclude
+
+    def spy(*args, **kwargs):
+        kept_float.append(list(args[5]))
+        return quantize_int8(*args, **kwargs)
+
+    monkeypatch.setattr(aa, "quantize_int8", spy)
+
+    def evaluate(path):  # a metric that only the 4 worst nodes hurt, one point each
+        return 50.0 if path == fp32 else 50.0 - len(set(worst) - set(kept_float[-1]))
+
+    res = quantize_with_accuracy_control(fp32, tmp_path / "m.int8.onnx", imgs, idx, evaluate,
+                                         max_drop=0.0, step=2, max_trials=5)
+    assert res.fell_back == worst and res.drop == 0.0  # two trials of two nodes, worst first

@@ -102,6 +102,11 @@ def test_int8_quantizes_convs_keeps_head_output_float_and_checks_calibration(exp
     convs = [n for n in proto.graph.node if n.op_type == "Conv"]
     assert convs and all(set(n.input) & q_inputs for n in convs)
     assert read_metadata(res.path).precision == "int8"
+    # The calibration crops set the ranges (MinMax): the network input's scale is their span.
+    scale = _activation_scales(res.path)["image"]
+    assert scale == pytest.approx((imgs.max() - min(imgs.min(), 0.0)) / 255.0, rel=1e-3)
+    other = quantize_int8(path, tmp_path / "x4.onnx", imgs * 4, np.zeros(8, np.int64))
+    assert _activation_scales(other.path)["image"] == pytest.approx(4 * scale, rel=1e-3)
     with pytest.raises(PoselectrError, match="empty"):
         quantize_int8(path, tmp_path / "x.onnx", imgs[:0], np.zeros(0, np.int64))
     with pytest.raises(PoselectrError, match="rebuild the calibration set"):
@@ -138,3 +143,31 @@ def test_fixed_point_steps_come_from_the_probe_crops(tmp_path):
         export_onnx(model, meta, tmp_path / "bad.onnx", probe=(probe[0][:, :, :32], probe[1]))
     with pytest.raises(PoselectrError, match="sparsemax form"):
         export_onnx(model, meta, tmp_path / "bad.onnx", sparsemax="bisection")
+
+
+def _activation_scales(path) -> dict[str, float]:
+    """Quantized tensor name -> its activation scale (the QuantizeLinear nodes' scales)."""
+    proto = onnx.load(str(path))
+    inits = {i.name: onnx.numpy_helper.to_array(i) for i in proto.graph.initializer}
+    return {n.input[0]: float(inits[n.input[1]]) for n in proto.graph.node
+            if n.op_type == "QuantizeLinear" and n.input[1] in inits and inits[n.input[1]].size == 1}
+
+
+def test_percentile_and_entropy_clip_the_tails_minmax_keeps(exported, tmp_path):
+    model, meta, path, _ = exported
+    rng = np.random.default_rng(3)
+    imgs = rng.normal(size=(16, 3, 64, 64)).astype(np.float32)
+    imgs[0, :, :4, :4] = 25.0  # a rare extreme input: its tail reaches the activations
+    idx = np.zeros(16, np.int64)
+    scales = {}
+    for method in ("minmax", "percentile", "entropy"):
+        res = quantize_int8(path, tmp_path / f"{method}.onnx", imgs, idx, method, percentile=99.0)
+        assert res.method == method
+        scales[method] = _activation_scales(res.path)
+    common = set(scales["minmax"]) & set(scales["percentile"]) & set(scales["entropy"])
+    assert common
+    for method in ("percentile", "entropy"):
+        assert all(scales[method][k] <= scales["minmax"][k] * 1.001 for k in common), method
+        assert sum(scales[method][k] < 0.9 * scales["minmax"][k] for k in common) >= len(common) // 4, method
+    with pytest.raises(PoselectrError, match="unknown calibration method"):
+        quantize_int8(path, tmp_path / "x.onnx", imgs, idx, "kl")

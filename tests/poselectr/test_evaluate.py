@@ -26,6 +26,19 @@ def test_score_counts_poses_within_a_tenth_of_the_diameter():
     assert "| **mean** | 3 | 75.0 |" in markdown_table(s)
 
 
+def test_symmetric_objects_are_scored_with_adds_and_the_others_with_add():
+    # A ring of points about z: turning it 90 deg about z moves every point (ADD fails) but onto
+    # another point of the ring (ADD-S passes). The same pose on the asymmetric object fails.
+    ang = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    ring = np.c_[0.05 * np.cos(ang), 0.05 * np.sin(ang), np.zeros_like(ang)]
+    turn = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    t = np.array([0.0, 0.0, 0.5])
+    recs = [PoseRecord(1, 0, 0, turn, t, np.eye(3), t), PoseRecord(2, 0, 0, turn, t, np.eye(3), t)]
+    s = score(recs, OBJS, {1: ring, 2: ring})
+    assert s["per_object"]["box"]["add_or_adds"] == 0.0
+    assert s["per_object"]["can"]["add_or_adds"] == 100.0
+
+
 def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
     flags = ["--batch-size", "4", "--steps-per-epoch", "2", "--epochs", "1", "--workers", "0",
              "--no-progress", "--val-limit", "4"]

@@ -63,11 +63,16 @@ def test_auc_on_known_errors():
 
 
 def test_bop_csv(tmp_path):
+    # A rotation that is not its own transpose: BOP wants R row-major (R[0, 1] = -1 second).
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     metrics.write_bop_csv(tmp_path / "r.csv", [
-        {"scene_id": 1, "im_id": 2, "obj_id": 3, "R": np.eye(3), "t": [0.1, 0, 0.5]}])
+        {"scene_id": 1, "im_id": 2, "obj_id": 3, "R": R, "t": [0.1, 0, 0.5], "score": 0.5}])
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
-    assert lines[1].split(",")[5] == "100.0000 0.0000 500.0000"
+    fields = lines[1].split(",")
+    assert fields[:4] == ["1", "2", "3", "0.5000"]
+    np.testing.assert_allclose(np.array(fields[4].split(), float).reshape(3, 3), R)
+    assert fields[5] == "100.0000 0.0000 500.0000"
 
 
 def test_so3_projection_torch_matches_numpy():

@@ -178,6 +178,26 @@ def test_rerun_recording(setup):
     assert run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
                     "--box", "1," + ",".join(str(v) for v in BOX1), "--rerun", f"save:{rrd}", "-q"]) == 0
     assert rrd.stat().st_size > 1000
+    # The recording holds the poses the runtime computed, at every frame.
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(rrd).stream().collect()
+    R1, t1 = setup["poses"][1]
+    hits = 0
+    for ent in store.schema().entity_paths():
+        if not ent.startswith("/world/camera/") or not ent.endswith("/obj_000001"):
+            continue
+        table = store.reader(index="frame", contents=ent).to_arrow_table()
+        if f"{ent}:Transform3D:translation" not in table.column_names:
+            continue
+        trans = [v for v in table.column(f"{ent}:Transform3D:translation").to_pylist() if v]
+        mats = [v for v in table.column(f"{ent}:Transform3D:mat3x3").to_pylist() if v]
+        assert len(trans) == len(mats) == 3
+        for tr, m in zip(trans, mats):
+            np.testing.assert_allclose(tr[0], t1, atol=1e-5)
+            np.testing.assert_allclose(np.reshape(m[0], (3, 3), order="F"), R1, atol=1e-5)
+        hits += 1
+    assert hits == 1
 
 
 @pytest.mark.skipif("NONE" not in cv2.getBuildInformation().split("GUI:")[1][:40],

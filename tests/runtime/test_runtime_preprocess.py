@@ -140,3 +140,23 @@ def test_undistortion_uses_scaled_intrinsics_and_skips_zero_distortion():
     und = Undistorter(cam)
     assert und(img) is img  # nothing to undistort: no copy, no remap
     assert und.intrinsics_for(320, 240).K[0, 0] == 250.0
+
+
+def test_half_size_frames_are_undistorted_with_the_half_size_camera():
+    """A camera calibrated at 640x480 filming 320x240: a dot near the corner lands where the
+    scaled camera (K / 2, same distortion) says, which full-size tables would miss by pixels."""
+    dist = np.array([-0.25, 0.08, 0.0, 0.0, 0.0])
+    cam = CameraIntrinsics(K=K, dist=dist, width=640, height=480)
+    img = np.zeros((240, 320, 3), np.uint8)
+    img[38:43, 278:283] = 255  # a 5x5 dot centred on (280, 40)
+    out = Undistorter(cam)(img)
+    ys, xs = np.nonzero(out[..., 0] > 60)
+    w = out[ys, xs, 0].astype(float)
+    got = np.array([(xs * w).sum() / w.sum(), (ys * w).sum() / w.sum()])
+    Ks = cam.scaled_to(320, 240).K
+    np.testing.assert_allclose(Ks[:2, :2], K[:2, :2] / 2)
+    np.testing.assert_allclose(Ks[:2, 2], K[:2, 2] / 2, atol=0.5)
+    want = cv2.undistortPoints(np.array([[[280.0, 40.0]]]), Ks, dist, P=Ks)[0, 0]
+    np.testing.assert_allclose(got, want, atol=1.0)
+    wrong = cv2.undistortPoints(np.array([[[280.0, 40.0]]]), K, dist, P=K)[0, 0]
+    assert np.linalg.norm(wrong - want) > 3  # the test can tell the two apart

@@ -68,6 +68,9 @@ def test_fixed_point_is_exact_once_it_has_the_steps_it_needs(scale):
     torch.testing.assert_close(sparsemax_fixed_point(x, -1, steps), sparsemax(x), atol=1e-10, rtol=0)
     torch.testing.assert_close(sparsemax_fixed_point(x, -1, steps + 3), sparsemax(x), atol=1e-10,
                                rtol=0)
+    if steps > 1:  # and it is the fewest: one step less is not exact on some row
+        short = sparsemax_fixed_point(x, -1, steps - 1)
+        assert (short - sparsemax(x)).abs().max() > 1e-9
 
 
 def test_fixed_point_with_too_few_steps_keeps_extra_mass_never_less():
