@@ -1,7 +1,7 @@
 """int8 static quantization with ONNX Runtime: QDQ, per-channel int8 weights, uint8 activations.
 
-Only Conv, MatMul and Gemm are quantized (and Relu, folded into its conv): they carry nearly
-all the MACs, and everything else (sparsemax, LayerNorm, softmax, the Legendre propagation's
+Only Conv, MatMul and Gemm are quantized (with Relu/Clip folded into its conv, and Pad): they
+carry nearly all the MACs, and everything else (sparsemax, LayerNorm, softmax, the Legendre propagation's
 reshapes) stays float. The pose head's last Gemm stays float by default: its 12 outputs mix rotation
 entries in [-1, 1] with translation codes on other scales under one activation scale.
 Measured on the trained edge model (800 held-out crops, docs/RESULTS.md): everything quantized
@@ -31,7 +31,9 @@ QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it
 # (without it the int8 edge model took 1.15x the time at 21.8 vs 23.8 dB output SQNR, ADD(-S)
 # within noise: benchmarks/quant_variants.py, docs/BENCHMARKS.md).
-OP_TYPES_TO_QUANTIZE = QUANTIZED_OPS + ("Relu",)
+# Clip is EfficientNet-Lite's ReLU6, folded the same way; Pad is its static 'SAME' padding, kept
+# in uint8 (zero pads to the zero point) rather than a float round trip on every stride-2 input.
+OP_TYPES_TO_QUANTIZE = QUANTIZED_OPS + ("Relu", "Clip", "Pad")
 DEFAULT_FLOAT_SCOPES = ("/head/out/",)
 
 
