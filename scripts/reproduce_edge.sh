@@ -1,14 +1,19 @@
 #!/usr/bin/env bash
-# Reproduce the shipped edge model (poselectr/assets/) and the numbers in docs/RESULTS.md:
-# render the benchmark, train the edge preset, evaluate, export fp32 + int8, run the parity suite.
-# About 13 min of rendering and ~45-80 min of training on 2 CPU cores (7 x 600 steps of 32 crops).
-# The shipped run was interrupted (a 65-min budget) and resumed with --resume; resume is exact.
+# Reproduce the shipped edge model (poselectr/assets/edge.pt, edge.int8.onnx) and its numbers in
+# docs/RESULTS.md: render the validation and test scenes, train the edge preset (EfficientNet-Lite0
+# from its ImageNet weights, crops rendered online, the point-matching loss, allocentric
+# rotations), evaluate on the held-out test split, export fp32 + int8, run the parity suite.
+# Training: 18 epochs x 600 steps x 32 crops (345,600 crops) in about 80 min on 2 CPU cores; a
+# run stopped by --time-budget or a kill continues exactly with the same command plus --resume.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
-[ -f data/synth/synth_info.json ] || $P synth --preset benchmark --out data/synth --workers 2
-$P train --data data/synth --preset edge --out runs/edge --epochs 7 --steps-per-epoch 600 \
-  --lr 5e-4 --lr-decay 0.7 --patience 3 --workers 1 --threads 2 --val-limit 600
+# 400 images of validation scenes (the train split: online training never reads it) and the
+# benchmark's 800-image test split (its own seed stream, never used for any choice).
+[ -f data/synth/synth_info.json ] || $P synth --preset benchmark --train-images 400 --test-images 800 \
+  --out data/synth --workers 2
+$P train --data data/synth --preset edge --online 19200 --epochs 18 --steps-per-epoch 600 \
+  --lr 5e-4 --lr-decay 0.83 --patience 0 --workers 1 --threads 2 --val-limit 600 --out runs/edge ${RESUME:+--resume}
 $P eval --checkpoint runs/edge/best.pt --data data/synth --split test --out runs/edge/eval
 mkdir -p poselectr/assets
 cp runs/edge/best.pt poselectr/assets/edge.pt

@@ -1,7 +1,8 @@
 """The parity suite on the shipped, trained edge model: the gates users run before they ship.
 
 fp32 ONNX must drift by numerical noise only; int8 may lose at most 1 ADD(-S) point. If the int8
-gate is not met, this test fails: it is never skipped.
+gate is not met, this test fails: it is never skipped. The fp32 file is not shipped (the
+checkpoint and the int8 file are): `poselectr export` rebuilds it here in seconds.
 """
 
 import json
@@ -21,15 +22,25 @@ def heldout(tmp_path_factory):
     from poselectr.data.synth import SplitSpec, SynthConfig, generate
 
     root = tmp_path_factory.mktemp("heldout")
-    cfg = SynthConfig(splits=(SplitSpec("test", 60, 3),), images_per_scene=60, seed=2027)
+    cfg = SynthConfig(splits=(SplitSpec("train", 12, 3), SplitSpec("test", 60, 3)), images_per_scene=60,
+                      seed=2027)
     generate(root, builtin_objects(), cfg, workers=1, progress=False)
     return root
 
 
+@pytest.fixture(scope="module")
+def shipped_fp32(heldout, tmp_path_factory):
+    """The shipped checkpoint exported to fp32 ONNX, as scripts/reproduce_edge.sh does."""
+    out = tmp_path_factory.mktemp("fp32") / "edge.onnx"
+    assert main(["export", "--checkpoint", str(ASSETS / "edge.pt"), "--out", str(out), "--dynamic-batch",
+                 "--calib", str(heldout), "--calib-split", "train", "--calib-samples", "64"]) == 0
+    return out
+
+
 @pytest.mark.slow
-def test_shipped_model_passes_parity_gates(heldout, tmp_path):
+def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     out = tmp_path / "parity"
-    rc = main(["parity", "--checkpoint", str(ASSETS / "edge.pt"), "--onnx", str(ASSETS / "edge.onnx"),
+    rc = main(["parity", "--checkpoint", str(ASSETS / "edge.pt"), "--onnx", str(shipped_fp32),
                "--int8", str(ASSETS / "edge.int8.onnx"), "--data", str(heldout), "--split", "test",
                "--max-add-drop", "1.0", "--max-drift-mm", "0.01", "--out", str(out)])
     report = json.loads(out.with_suffix(".json").read_text())
@@ -39,6 +50,6 @@ def test_shipped_model_passes_parity_gates(heldout, tmp_path):
     assert fp32["add_mm_max"] < 0.01, fp32
     assert int8["accuracy_change"] >= -1.0, int8["accuracy_change"]
     assert rc == 0 and report["passed"]
-    # The shipped model is a trained one (13.9% on the benchmark test split, docs/RESULTS.md):
-    # an untrained one scores ~0 here.
-    assert b["pytorch"]["mean_accuracy"] >= 5.0, b["pytorch"]["mean_accuracy"]
+    # The shipped model is the trained one (29.9% on the benchmark test split, 29.6% on these
+    # scenes; the first model, 13.9%, and an untrained one, ~0, would fail here).
+    assert b["pytorch"]["mean_accuracy"] >= 22.0, b["pytorch"]["mean_accuracy"]

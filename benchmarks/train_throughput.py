@@ -1,0 +1,149 @@
+"""Training throughput, old pipeline against new, side by side in one run (crops/s, 2 cores).
+
+Each configuration runs the trainer's own step (DataLoader -> forward -> loss -> backward ->
+Adam) for `--steps` steps after `--warmup`, in its own process, one after another, and the
+table gives each one's crops/s and its ratio to today's pipeline measured in this same run:
+
+* `png-resnet18`: today's shipped recipe: PNG frames decoded per crop (`PoseCropDataset`), the
+  ResNet-18 edge backbone from scratch, bf16 autocast, the paper's loss.
+* `png-lite0`: the same data path with the EfficientNet-Lite0 backbone (stem + 3 blocks frozen,
+  as in the first trial of issue 12), fp32: the "same model" reference.
+* `online-lite0`: online crops (`OnlineCropDataset`, 2 crops per rendered object), Lite0 with the
+  stem + 5 blocks frozen, fp32, the point-matching loss: the shipped training configuration.
+* `online-resnet18`: online crops with the ResNet-18 backbone (bf16).
+
+Usage: python -m benchmarks.train_throughput --data data/synth [--steps 60] [--only NAME,...]
+(run it on an otherwise idle machine: it owns both cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+CONFIGS = {
+    "png-resnet18": dict(data="png", backbone="resnet18", freeze=0, bf16=True, loss="paper"),
+    "png-lite0": dict(data="png", backbone="efficientnet_lite0", freeze=3, bf16=False, loss="paper"),
+    "online-lite0": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False, loss="pm"),
+    "online-resnet18": dict(data="online", backbone="resnet18", freeze=0, bf16=True, loss="pm"),
+}
+
+
+def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads: int) -> dict:
+    """Run one configuration in this process; returns its figures."""
+    import numpy as np
+    import torch
+    from torch.utils.data import DataLoader
+
+    from poselectr.commands.common import model_points, runtime_objects
+    from poselectr.config import make_config
+    from poselectr.data.bop import BopReader
+    from poselectr.data.dataset import PoseCropDataset, worker_init_fn
+    from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
+    from poselectr.losses import point_matching_loss, pose_loss
+    from poselectr.models import build_model
+    from poselectr.symmetry import symmetry_transforms
+
+    c = CONFIGS[name]
+    torch.set_num_threads(threads)
+    reader = BopReader(root)
+    ids = reader.obj_ids
+    cfg = make_config("edge", backbone=c["backbone"], num_objects=len(ids))
+    bs = cfg.train.batch_size
+    n = (steps + warmup + 2) * bs
+    if c["data"] == "png":
+        ds = PoseCropDataset(reader, "train", input_size=128, train=True, object_list=ids, seed=0)
+    else:
+        mesh_ids, meshes = dataset_meshes(root)
+        params, K, w, h, k = scene_distribution(root)
+        ds = OnlineCropDataset(meshes, mesh_ids, length=n, K=K, width=w, height=h,
+                               objects_per_image=k, scene=params, crops_per_object=2, seed=0)
+    loader = DataLoader(ds, batch_size=bs, shuffle=c["data"] == "png", drop_last=True,
+                        num_workers=workers, worker_init_fn=worker_init_fn,
+                        multiprocessing_context="spawn" if workers else None,
+                        prefetch_factor=4 if workers else None)
+    model = build_model(cfg.model)
+    if c["freeze"]:
+        model.backbone.freeze(c["freeze"])
+    model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4, fused=True)
+    objects = runtime_objects(reader, ids)
+    pm = point_matching_loss(model_points(reader, ids), {
+        o: symmetry_transforms(reader.objects[o].symmetries_continuous, reader.objects[o].symmetries_discrete)
+        for o in ids}, {o.obj_id: o.diameter for o in objects}, ids, cfg.model.translation)
+    model.train()
+    t0, data_wait, done = None, 0.0, 0
+    it = iter(loader)
+    for step in range(steps + warmup):
+        if step == warmup:
+            t0, data_wait = time.perf_counter(), 0.0
+        tw = time.perf_counter()
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(loader)
+            batch = next(it)
+        data_wait += time.perf_counter() - tw
+        x = batch["image"].contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=c["bf16"]):
+            pred = model(x, batch["obj_index"])
+        if c["loss"] == "pm":
+            loss, _ = pm(pred, batch["target"], batch["R"], batch["t"], batch["obj_index"], batch["K"],
+                         batch["box"])
+        else:
+            loss, _ = pose_loss(pred.float(), batch["target"])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step >= warmup:
+            done += len(x)
+    dt = time.perf_counter() - t0
+    return {"name": name, "crops_per_s": done / dt, "data_wait_share": data_wait / dt,
+            "steps": steps, "batch": bs, "workers": workers, "threads": threads,
+            "loss_finite": bool(np.isfinite(loss.item()))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="a BOP root with a train split and its meshes")
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--warmup", type=int, default=8)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--only", default=",".join(CONFIGS))
+    p.add_argument("--json", default=None, help="also write the rows here")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.child:
+        print(json.dumps(measure(a.data, a.child, a.steps, a.warmup, a.workers, a.threads)))
+        return 0
+    rows = []
+    for name in a.only.split(","):
+        cmd = [sys.executable, "-m", "benchmarks.train_throughput", "--data", a.data, "--child", name,
+               "--steps", str(a.steps), "--warmup", str(a.warmup), "--workers", str(a.workers),
+               "--threads", str(a.threads)]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode:
+            print(out.stderr[-2000:], file=sys.stderr)
+            return 1
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        print(f"{name}: {rows[-1]['crops_per_s']:.1f} crops/s", file=sys.stderr, flush=True)
+    base = next((r["crops_per_s"] for r in rows if r["name"] == "png-resnet18"), rows[0]["crops_per_s"])
+    lite = next((r["crops_per_s"] for r in rows if r["name"] == "png-lite0"), None)
+    print("| configuration | crops/s | vs png-resnet18 | vs png-lite0 | data wait |")
+    print("|---|---:|---:|---:|---:|")
+    for r in rows:
+        vs_lite = f"{r['crops_per_s'] / lite:.2f}x" if lite else "-"
+        print(f"| {r['name']} | {r['crops_per_s']:.1f} | {r['crops_per_s'] / base:.2f}x | {vs_lite} | "
+              f"{100 * r['data_wait_share']:.0f}% |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
