@@ -119,6 +119,9 @@ def run(args: argparse.Namespace) -> int:
         n_val = max(1, int(round(len(scenes) * args.val_fraction))) if len(scenes) > 1 else 0
         train_scenes = scenes[:len(scenes) - n_val] if n_val else scenes
         val_root_split, val_scenes = args.train_split, (scenes[len(scenes) - n_val:] or scenes)
+    if args.online < 0 or args.online_reuse < 1:
+        raise PoselectrError("--online takes a number of crops per epoch (> 0) and --online-reuse "
+                             "a number of crops per rendered object (>= 1)")
     if args.online:
         from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
 

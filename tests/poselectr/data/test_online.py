@@ -113,3 +113,14 @@ def test_online_training_through_the_cli(small_bop, tmp_path):
     ck = load_checkpoint(out / "last.pt")
     assert ck["config_obj"].train.loss.kind == "pm" and ck["config_obj"].model.backbone == "efficientnet_lite0"
     assert len(ck["history"]) == 1 and np.isfinite(ck["history"][0]["loss"])
+
+
+def test_bad_online_flags_are_one_line_errors(small_bop, tmp_path, capsys):
+    from poselectr.cli import main
+
+    base = ["train", "--data", str(small_bop), "--out", str(tmp_path / "r"), "--workers", "0",
+            "--no-progress"]
+    assert main([*base, "--online", "-3"]) == 2
+    assert "--online takes a number of crops per epoch" in capsys.readouterr().err
+    assert main([*base, "--online", "8", "--online-reuse", "0"]) == 2
+    assert "--online-reuse" in capsys.readouterr().err
