@@ -44,7 +44,7 @@ def dataset_meshes(root: str | Path) -> tuple[list[int], list[ObjectModel]]:
 
     A dataset made by `poselectr synth` from the built-ins gets the built-in meshes themselves
     (the exact vertices, normals and paint its images were rendered with); any other root gets
-    its `models/obj_XXXXXX.ply` files read in mm, as BOP publishes them.
+    its `models/obj_*.ply` files read in mm, as BOP publishes them.
     """
     root = Path(root)
     info_path = root / "synth_info.json"

@@ -17,13 +17,18 @@ def _float_convs(path):
     return sum(1 for n in proto.graph.node if n.op_type == "Conv" and not set(n.input) & dq)
 
 
-def test_falls_back_worst_nodes_until_within_budget(tmp_path):
+def _tiny_export(tmp_path, seed: int):
+    """A tiny random-weight model exported to fp32 ONNX, and 8 random calibration crops."""
     cfg = make_config("edge", input_size=64, dim=32, heads=2, head_hidden=32)
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     meta = ModelMetadata(input_size=64, objects=(ObjectInfo(1, "a", 0.1, False, (0,) * 3, (1,) * 3),))
     fp32 = tmp_path / "m.onnx"
     export_onnx(build_model(cfg.model).eval(), meta, fp32)
-    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    return fp32, np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+
+
+def test_falls_back_worst_nodes_until_within_budget(tmp_path):
+    fp32, imgs = _tiny_export(tmp_path, seed=0)
 
     # A stand-in metric: every conv left quantized beyond the first 10 costs one point. The
     # loop must keep falling back until 10 or fewer remain quantized.
@@ -48,12 +53,7 @@ def test_the_worst_nodes_fall_back_first(tmp_path, monkeypatch):
     from export.accuracy_aware import rank_by_quantization_error
     from export.quantize import default_float_nodes, quantize_int8
 
-    cfg = make_config("edge", input_size=64, dim=32, heads=2, head_hidden=32)
-    torch.manual_seed(1)
-    meta = ModelMetadata(input_size=64, objects=(ObjectInfo(1, "a", 0.1, False, (0,) * 3, (1,) * 3),))
-    fp32 = tmp_path / "m.onnx"
-    export_onnx(build_model(cfg.model).eval(), meta, fp32)
-    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    fp32, imgs = _tiny_export(tmp_path, seed=1)
     idx = np.zeros(8, np.int64)
     full = tmp_path / "full.int8.onnx"
     quantize_int8(fp32, full, imgs, idx, "minmax", list(default_float_nodes(fp32)))
