@@ -194,12 +194,8 @@ def decode_pose(
     t = decode_translation(out[:, 9:], K, box, mode)
     R = project_to_so3(out[:, :9])
     if rotation != "egocentric":
-        if not np.all(t[:, 2] > 0):
-            # behind the camera there is no ray to turn along; the runtime flags such poses
-            ok = t[:, 2] > 0
-            R[ok] = decode_rotation(R[ok], t[ok], rotation)
-        else:
-            R = decode_rotation(R, t, rotation)
+        ok = t[:, 2] > 0  # behind the camera there is no ray to turn along; the runtime flags those
+        R[ok] = decode_rotation(R[ok], t[ok], rotation)
     return R, t
 
 
