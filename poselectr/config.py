@@ -126,12 +126,18 @@ class LossConfig:
 
     `paper`: eta1 * ||R_hat - R||_F^2 + eta2 * ||t_hat - t||^2 on the raw outputs. `pm`: the
     symmetry-aware point-matching loss (`losses.PointMatchingLoss`), both terms in fractions of
-    the object's diameter.
+    the object's diameter. `project_rotation`: `pm` matches the points under the nearest
+    rotation of the raw 3x3 output (what deployment decodes), plus `eta_orthogonal` x
+    ||R_hat - nearest rotation||_F^2 to keep the raw output a rotation; without it, the network
+    learnt to hedge between look-alike poses by shrinking R_hat towards rank 1 (the shipped
+    model of Dec 2026 at singular values 1 / 0.4 / 0.2 on its asymmetric objects).
     """
 
     kind: str = "pm"
     eta_rotation: float = 1.0
     eta_translation: float = 1.0
+    project_rotation: bool = True
+    eta_orthogonal: float = 0.1
 
     def __post_init__(self) -> None:
         _check_choice("loss", self.kind, LOSS_KINDS)
@@ -143,6 +149,8 @@ class TrainConfig:
 
     `backbone_freeze`: EfficientNet-Lite blocks kept frozen (with the stem, BatchNorm in eval
     mode); -1 picks the backbone's default (`DEFAULT_FREEZE`), 0 trains the whole backbone.
+    `init`: a checkpoint whose weights start the run (fresh optimizer and schedule): a second
+    stage of training, e.g. with another loss; recorded so a checkpoint says where it began.
     """
 
     epochs: int = 8
@@ -157,6 +165,7 @@ class TrainConfig:
     seed: int = 0
     max_steps_per_epoch: int = 0
     backbone_freeze: int = -1
+    init: str = ""
     loss: LossConfig = field(default_factory=LossConfig)
 
 
@@ -176,7 +185,9 @@ class Config:
     def from_dict(d: dict[str, Any]) -> "Config":
         train = dict(d.get("train", {}))
         # checkpoints from before the loss choice existed were trained with the paper's loss
-        loss = LossConfig(**{"kind": "paper", **train.pop("loss", {})})
+        # ... and those from before `project_rotation` matched points under the raw 3x3 output
+        loss = LossConfig(**{"kind": "paper", "project_rotation": False, "eta_orthogonal": 0.0,
+                             **train.pop("loss", {})})
         return Config(
             preset=d["preset"],
             variant=d["variant"],

@@ -10,7 +10,12 @@ from runtime.geometry import SITE_DEPTH_UNIT, decode_pose, decode_translation, e
 
 
 def project_to_so3(m: torch.Tensor) -> torch.Tensor:
-    """Nearest rotations (SVD, det fixed to +1).
+    """Nearest rotations (SVD, det fixed to +1), differentiable with a stable gradient.
+
+    The runtime's `runtime.geometry.project_to_so3` for batched tensors. Its backward is the
+    polar decomposition's (`_SpecialOrthogonalize`), not autograd through `torch.linalg.svd`:
+    that one divides by s_i^2 - s_j^2 and turns inf/NaN exactly where a trained network's
+    outputs end up, at nearly orthogonal matrices (all singular values ~1).
 
     Args:
         m: (B, 9) row-major or (B, 3, 3) matrices.
@@ -20,11 +25,37 @@ def project_to_so3(m: torch.Tensor) -> torch.Tensor:
     """
     if m.shape[-1] == 9:
         m = m.reshape(*m.shape[:-1], 3, 3)
-    u, _, vh = torch.linalg.svd(m.double())
-    det = torch.linalg.det(u @ vh)
-    d = torch.ones(*m.shape[:-2], 3, dtype=torch.float64, device=m.device)
-    d[..., 2] = torch.where(det < 0, -1.0, 1.0)
-    return ((u * d.unsqueeze(-2)) @ vh).to(m.dtype)
+    return _SpecialOrthogonalize.apply(m)
+
+
+class _SpecialOrthogonalize(torch.autograd.Function):
+    """R = U diag(1, 1, d) V^T for M = U S V^T, d = sign det(U V^T).
+
+    Backward: write M = R P with P = V S' V^T symmetric, S' = diag(s1, s2, d s3). Then
+    dR = R Omega with Omega skew and V^T Omega V = (V^T A V)_ij / (s'_i + s'_j),
+    A = R^T dM - dM^T R, so dL/dM = R V W V^T with W_ij = (H_ij - H_ji) / (s'_i + s'_j),
+    H = V^T R^T G V. The denominators are sums, not differences, of singular values: finite
+    for every M except where the nearest rotation itself is undefined (s'_i + s'_j = 0).
+    """
+
+    @staticmethod
+    def forward(ctx, m: torch.Tensor) -> torch.Tensor:
+        u, s, vh = torch.linalg.svd(m.double())
+        d = torch.where(torch.linalg.det(u @ vh) < 0, -1.0, 1.0)
+        signs = torch.ones_like(s)
+        signs[..., 2] = d
+        r = (u * signs.unsqueeze(-2)) @ vh
+        ctx.save_for_backward(r, vh, s * signs)
+        return r.to(m.dtype)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        r, vh, s = ctx.saved_tensors
+        v = vh.transpose(-1, -2)
+        h = vh @ r.transpose(-1, -2) @ grad.double() @ v
+        denom = (s.unsqueeze(-1) + s.unsqueeze(-2)).clamp_min(1e-6)
+        w = (h - h.transpose(-1, -2)) / denom
+        return (r @ v @ w @ vh).to(grad.dtype)
 
 
 def decode_translation_torch(code: torch.Tensor, K: torch.Tensor, box: torch.Tensor,

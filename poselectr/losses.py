@@ -35,9 +35,9 @@ class PointMatchingLoss(torch.nn.Module):
     """Symmetry-aware point matching, in fractions of the object's diameter (ADD's own unit).
 
     rotation: mean over model points x of |R_hat x - R S x|_1, minimised over the object's
-    symmetry transforms S (a symmetric object's ambiguous target costs nothing); R_hat is the raw
-    3x3 output (SVD projection comes after the network, as in deployment) and R the rotation in
-    the model's encoding (`runtime.geometry.encode_rotation`: allocentric or egocentric). translation:
+    symmetry transforms S (a symmetric object's ambiguous target costs nothing); R_hat is the
+    nearest rotation of the raw 3x3 output (`project_rotation`, what deployment decodes; else the
+    raw output itself), and R the rotation in the model's encoding (`runtime.geometry.encode_rotation`: allocentric or egocentric). translation:
     |t_hat - t*|_1 with t_hat decoded from the codes with K and the crop box and t* the ground
     truth moved by the chosen symmetry's offset. Both are divided by the diameter, so a depth
     error counts exactly as much as the point error ADD would charge for it: under the paper's
@@ -49,16 +49,26 @@ class PointMatchingLoss(torch.nn.Module):
         sym_t: (O, S, 3) symmetry translations [m] (padded with zeros).
         diameters: (O,) [m].
         translation: the model's translation mode ("site" or "absolute").
+        project_rotation: match points under the projected rotation, and add
+            `eta_orthogonal` x mean ||raw - projected||_F^2 (reported as `loss_orth`).
+
+    Why project: with the raw output in the point term, the loss is lowest for an uncertain
+    pose at the average of its candidates, a shrunken matrix (all points pulled to the centre),
+    which SVD then turns into an arbitrary rotation. Under the projection only committing to
+    one rotation pays (Levinson et al. 2020, "An Analysis of SVD for Deep Rotation Estimation").
     """
 
     def __init__(self, points: torch.Tensor, sym_R: torch.Tensor, sym_t: torch.Tensor,
-                 diameters: torch.Tensor, translation: str = "site") -> None:
+                 diameters: torch.Tensor, translation: str = "site", project_rotation: bool = False,
+                 eta_orthogonal: float = 0.0) -> None:
         super().__init__()
         self.register_buffer("points", points.float())
         self.register_buffer("sym_R", sym_R.float())
         self.register_buffer("sym_t", sym_t.float())
         self.register_buffer("diameters", diameters.float())
         self.translation = translation
+        self.project_rotation = project_rotation
+        self.eta_orthogonal = eta_orthogonal
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                 obj_index: torch.Tensor, K: torch.Tensor, box: torch.Tensor, eta_rotation: float = 1.0,
@@ -66,13 +76,14 @@ class PointMatchingLoss(torch.nn.Module):
         """Loss of (B, 12) outputs against the dataset's (B, 12) `target` (its 9 rotation
         entries), the true R (B, 3, 3) (egocentric) and t (B, 3) [m]; K (B, 3, 3) [px], box
         (B, 3) [px]; obj_index (B,). Returns the scalar and its two terms (detached)."""
-        from poselectr.geometry import decode_translation_torch
+        from poselectr.geometry import decode_translation_torch, project_to_so3
 
         pred = pred.float()
         b = pred.shape[0]
         P = self.points[obj_index]  # (B, M, 3)
         d = self.diameters[obj_index]  # (B,)
-        R_hat = pred[:, :9].reshape(b, 3, 3)
+        raw = pred[:, :9].reshape(b, 3, 3)
+        R_hat = project_to_so3(raw) if self.project_rotation else raw
         est = P @ R_hat.transpose(1, 2)  # (B, M, 3)
         R_net = target[:, :9].float().reshape(b, 3, 3)
         R_sym = R_net.unsqueeze(1) @ self.sym_R[obj_index]  # (B, S, 3, 3)
@@ -85,12 +96,18 @@ class PointMatchingLoss(torch.nn.Module):
         t_hat = decode_translation_torch(pred[:, 9:], K.float(), box.float(), self.translation)
         trans = ((t_hat - t_star).abs().sum(-1) / d).mean()
         loss = eta_rotation * rot + eta_translation * trans
-        return loss, {"loss_rot": rot.detach(), "loss_trans": trans.detach()}
+        parts = {"loss_rot": rot.detach(), "loss_trans": trans.detach()}
+        if self.project_rotation:
+            orth = (raw - R_hat.detach()).pow(2).sum((1, 2)).mean()
+            loss = loss + self.eta_orthogonal * orth
+            parts["loss_orth"] = orth.detach()
+        return loss, parts
 
 
 def point_matching_loss(points: dict[int, "np.ndarray"], symmetries: dict[int, tuple],
                         diameters: dict[int, float], obj_ids: list[int], translation: str,
-                        n_points: int = 256) -> PointMatchingLoss:
+                        n_points: int = 256, project_rotation: bool = False,
+                        eta_orthogonal: float = 0.0) -> PointMatchingLoss:
     """Build the loss for the objects `obj_ids` (obj_index order).
 
     Args:
@@ -112,4 +129,5 @@ def point_matching_loss(points: dict[int, "np.ndarray"], symmetries: dict[int, t
         ST.append(np.concatenate([ts, np.zeros((pad, 3))]))
     return PointMatchingLoss(torch.tensor(np.stack(P)), torch.tensor(np.stack(SR)),
                              torch.tensor(np.stack(ST)),
-                             torch.tensor([float(diameters[o]) for o in obj_ids]), translation)
+                             torch.tensor([float(diameters[o]) for o in obj_ids]), translation,
+                             project_rotation, eta_orthogonal)

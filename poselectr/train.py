@@ -108,7 +108,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     torch.manual_seed(tc.seed)
 
     model = build_model(cfg.model)
-    if backbone_weights and not resume:
+    if tc.init and not resume:
+        init_from_checkpoint(model, cfg, tc.init)
+    elif backbone_weights and not resume:
         load_backbone_weights(model, cfg, backbone_weights)
     freeze = tc.backbone_freeze if tc.backbone_freeze >= 0 else DEFAULT_FREEZE.get(cfg.model.backbone, 0)
     if freeze:
@@ -122,7 +124,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         diam = {o.obj_id: o.diameter for o in objects}
         ids = [o.obj_id for o in objects]
         sym = {o: (symmetries or {}).get(o, (np.eye(3)[None], np.zeros((1, 3)))) for o in ids}
-        loss_fn = point_matching_loss(points, sym, diam, ids, cfg.model.translation)
+        loss_fn = point_matching_loss(points, sym, diam, ids, cfg.model.translation,
+                                      project_rotation=tc.loss.project_rotation,
+                                      eta_orthogonal=tc.loss.eta_orthogonal)
     # fused: one kernel for all parameters; the per-tensor loop cost ~10% of a CPU step.
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=tc.lr,
                            weight_decay=tc.weight_decay, fused=True)
@@ -191,6 +195,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         sampler.skip_batches = start_step if epoch == start_epoch else 0
         model.train()
         sums = {"loss": 0.0, "loss_rot": 0.0, "loss_trans": 0.0, "seen": 0, "time": 0.0}
+        if loss_fn is not None and loss_fn.project_rotation:
+            sums["loss_orth"] = 0.0
         if epoch == start_epoch and resumed_sums:
             sums.update(resumed_sums)  # the running means of the interrupted epoch go on
         seen, t_epoch = int(sums.pop("seen")), time.perf_counter() - sums.pop("time")
@@ -269,7 +275,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             stopped_early = True
             break
     if world > 1:
-        torch.distributed.barrier()
+        _check_ranks(model, sampler, world, rank)
     if rank == 0 and stopped_early:
         log.info("early stop: validation ADD(-S) did not improve for %d epochs", stale)
     return TrainResult(best, len(history), history, out / "best.pt")
@@ -289,6 +295,39 @@ def load_backbone_weights(model, cfg: Config, weights: str | Path) -> None:
     from poselectr.models.resnet import load_torchvision_weights
 
     load_torchvision_weights(model.backbone, weights)
+
+
+def _check_ranks(model, sampler: EpochOrder, world: int, rank: int) -> None:
+    """After a DDP run: every rank must hold the same weights (DDP averaged every gradient) and
+    have read its own disjoint shard of the last epoch. A silent desync would ship rank 0's
+    model as if it were trained on all the data; this fails the run instead."""
+    dist = torch.distributed
+    flat = torch.cat([p.detach().float().flatten() for p in model.parameters()])
+    weights = [torch.empty_like(flat) for _ in range(world)]
+    dist.all_gather(weights, flat)
+    order = torch.as_tensor(sampler.order(), dtype=torch.int64)
+    orders = [torch.empty_like(order) for _ in range(world)]
+    dist.all_gather(orders, order)
+    same = all(torch.equal(w, weights[0]) for w in weights)
+    every = torch.cat(orders)
+    disjoint = len(torch.unique(every)) == len(every)
+    if not (same and disjoint):
+        raise RuntimeError(f"DDP ranks disagree after training: identical weights {same}, "
+                           f"disjoint data shards {disjoint}")
+    if rank == 0:
+        log.info("ddp: %d ranks hold identical weights; each read its own %d of %d crops per epoch",
+                 world, len(order), sampler.n)
+
+
+def init_from_checkpoint(model, cfg: Config, path: str | Path) -> None:
+    """Start `model` from the weights of the checkpoint at `path` (weights only: a new run's
+    optimizer and schedule start fresh). The checkpoint's model config must equal `cfg.model`."""
+    ck = load_checkpoint(path)
+    if ck["config_obj"].model != cfg.model:
+        raise PoselectrError(f"--init {path}: that checkpoint is a different model "
+                             f"({ck['config_obj'].preset}/{ck['config_obj'].variant}); pass the same "
+                             "--preset/--variant/--backbone it was trained with")
+    model.load_state_dict(ck["model"])
 
 
 def write_metrics(path: Path, history: list[dict]) -> None:

@@ -50,6 +50,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", choices=["pm", "paper"],
                    help="pm: symmetry-aware point matching (default); paper: the paper's "
                         "Frobenius + squared translation loss")
+    p.add_argument("--pm-rotation", choices=["projected", "raw"],
+                   help="pm loss: match points under the nearest rotation of the output "
+                        "(default) or under the raw 3x3 output (the first pm models)")
+    p.add_argument("--eta-orthogonal", type=float,
+                   help="weight of ||R_hat - nearest rotation||_F^2 under --pm-rotation projected "
+                        "(default 0.1)")
+    p.add_argument("--init", type=Path, metavar="CKPT",
+                   help="start from this checkpoint's weights (fresh optimizer and schedule): a "
+                        "second training stage; the model flags must match it")
     p.add_argument("--online", type=int, default=0, metavar="N",
                    help="render N fresh training crops per epoch from DATA's meshes and scene "
                         "distribution instead of reading the training split (which then only "
@@ -82,10 +91,14 @@ def build_config(args: argparse.Namespace, num_objects: int):
         loss = replace(loss, eta_translation=args.eta_translation)
     if args.loss:
         loss = replace(loss, kind=args.loss)
+    if args.pm_rotation:
+        loss = replace(loss, project_rotation=args.pm_rotation == "projected")
+    if args.eta_orthogonal is not None:
+        loss = replace(loss, eta_orthogonal=args.eta_orthogonal)
     fields = {"backbone_freeze": args.freeze, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
               "lr_decay": args.lr_decay, "early_stop_patience": args.patience,
               "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,
-              "num_workers": args.workers}
+              "num_workers": args.workers, "init": str(args.init) if args.init else None}
     bf16 = args.bf16 if args.bf16 is not None else cfg.model.backbone.startswith("resnet")
     t = replace(t, loss=loss, bf16=bf16,
                 **{k: v for k, v in fields.items() if v is not None})

@@ -121,3 +121,62 @@ def test_allocentric_rotation_round_trip_and_what_it_means():
     R_dec, t_dec = decode_pose(out, Kn, box, "site", "allocentric")
     np.testing.assert_allclose(t_dec[0], right, atol=1e-9)
     np.testing.assert_allclose(R_dec[0], R[1], atol=1e-9)
+
+
+def _hedge_case(project: bool):
+    """One asymmetric box-like object seen along its long axis, four look-alike targets (quarter
+    turns about that axis) for the same crop."""
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-0.05, 0.05, size=(400, 3)) * [1.0, 0.6, 0.6]
+    loss_fn = point_matching_loss({1: pts}, {1: (np.eye(3)[None], np.zeros((1, 3)))}, {1: 0.1}, [1],
+                                  "site", project_rotation=project, eta_orthogonal=0.1)
+    R1 = torch.tensor(axis_angle_matrix([0.2, 0.9, 0.1], 0.7), dtype=torch.float64)
+    targets = [R1 @ torch.tensor(axis_angle_matrix([1.0, 0, 0], k * np.pi / 2)) for k in range(4)]
+    t = torch.tensor([0.0, 0.02, 0.6], dtype=torch.float64)
+    box = torch.tensor([325.0, 260.0, 110.0], dtype=torch.float64)
+
+    def expected_loss(R_pred):
+        pred = _target(R_pred, t, box)[None]
+        total = 0.0
+        for R in targets:
+            loss, parts = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(),
+                                  torch.zeros(1, dtype=torch.long), K[None].float(), box[None].float())
+            total += loss.item() / len(targets)
+        return total, parts
+
+    return expected_loss, targets
+
+
+def test_projected_pm_loss_gives_hedging_nothing():
+    """The raw-output pm model learnt to average look-alike poses (its outputs near rank 1, the
+    shipped model of Dec 2026); under projection no average beats committing to one of them."""
+    raw_loss, targets = _hedge_case(project=False)
+    hedge = sum(targets) / 4 + 0.05 * targets[0]  # ~ R1 diag(1, 0, 0): the long axis only
+    assert raw_loss(hedge)[0] < 0.9 * raw_loss(targets[0])[0]  # the bug: hedging pays on raw outputs
+    proj_loss, targets = _hedge_case(project=True)
+    assert proj_loss(hedge)[0] > min(proj_loss(R)[0] for R in targets)
+
+
+def test_projected_pm_loss_charges_only_the_orthogonality_for_scale():
+    loss_fn, targets = _hedge_case(project=True)
+    exact, parts = loss_fn(targets[0])
+    scaled, parts_scaled = loss_fn(0.5 * targets[0])
+    assert parts_scaled["loss_rot"].item() == pytest.approx(parts["loss_rot"].item(), abs=1e-6)
+    # ||0.5 R - R||_F^2 = 0.25 * 3
+    assert parts_scaled["loss_orth"].item() == pytest.approx(0.75, rel=1e-5)
+    assert scaled - exact == pytest.approx(0.1 * 0.75, rel=1e-4)
+
+
+def test_checkpoints_from_before_the_projection_keep_their_raw_pm_loss():
+    from poselectr.config import Config, make_config
+
+    new = make_config("edge", num_objects=3)
+    assert new.train.loss.project_rotation and new.train.loss.eta_orthogonal == 0.1
+    old = new.to_dict()
+    for key in ("project_rotation", "eta_orthogonal"):
+        del old["train"]["loss"][key]
+    del old["train"]["init"]
+    back = Config.from_dict(old)
+    assert back.train.loss.kind == "pm" and not back.train.loss.project_rotation
+    assert back.train.loss.eta_orthogonal == 0.0 and back.train.init == ""
+    assert Config.from_dict(new.to_dict()) == new

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -71,6 +72,26 @@ def test_checkpoint_of_other_preset_is_refused(small_bop, tmp_path):
         load_checkpoint(out / "last.pt", expect_preset="paper")
 
 
+def test_init_starts_from_a_checkpoint_with_a_fresh_schedule(small_bop, tmp_path, capsys):
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
+    start = load_checkpoint(first / "best.pt")["model"]
+    # zero steps of training: the second stage's weights are exactly the first stage's
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(second), "--epochs", "1",
+                 "--init", str(first / "best.pt"), "--lr", "0", "--pm-rotation", "raw"]) == 0
+    ck = load_checkpoint(second / "last.pt")
+    # (BatchNorm statistics move in train mode even at lr 0: compare the weights)
+    assert all(torch.equal(ck["model"][k], v) for k, v in start.items()
+               if "running" not in k and "num_batches" not in k)
+    assert ck["config_obj"].train.init == str(first / "best.pt")
+    assert ck["config_obj"].train.loss.project_rotation is False
+    assert [e["epoch"] for e in ck["history"]] == [1]  # its own schedule, from epoch 1
+    # a checkpoint of another model is refused in one line
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(tmp_path / "x"), "--epochs", "1",
+                 "--init", str(first / "best.pt"), "--backbone", "resnet18"]) == 2
+    assert "different model" in capsys.readouterr().err
+
+
 def test_torchrun_two_cpu_processes(small_bop, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -80,6 +101,11 @@ def test_torchrun_two_cpu_processes(small_bop, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     h = _history(out)
     assert len(h) == 1 and h[0]["epoch"] == 1
+    # both ranks ended with the same weights, each on its own half (`_check_ranks` raises if not)
+    assert re.search(r"ddp: 2 ranks hold identical weights; each read its own (\d+) of (\d+) crops",
+                     proc.stderr + proc.stdout)
+    got = re.search(r"each read its own (\d+) of (\d+) crops", proc.stderr + proc.stdout)
+    assert int(got.group(1)) == int(got.group(2)) // 2
 
 
 def test_early_stopping_and_lr_decay(small_bop, tmp_path, monkeypatch):
@@ -127,3 +153,36 @@ def test_epoch_order_shards_disjoint_halves_and_resumes_mid_epoch():
     assert list(a) == a.order()[8:].tolist()  # resume after 2 batches of 4
     ordered = EpochOrder(10, 3, 4, shuffle=False)
     assert list(ordered) == list(range(10))  # online sets are read in order
+
+
+def _ranks_worker(rank: int, init: str, mode: str, queue) -> None:
+    import torch.distributed as dist
+
+    from poselectr.train import EpochOrder, _check_ranks
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    torch.manual_seed(0 if mode != "weights" else rank)  # "weights": as if DDP never synced them
+    model = torch.nn.Linear(3, 2)
+    sampler = EpochOrder(10, seed=0, batch_size=1, rank=rank if mode != "shards" else 0, world=2)
+    try:
+        _check_ranks(model, sampler, 2, rank)
+        queue.put((rank, "ok"))
+    except RuntimeError as e:
+        queue.put((rank, str(e)))
+    dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("mode", ["ok", "weights", "shards"])
+def test_rank_check_catches_unsynced_weights_and_shared_shards(tmp_path, mode):
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    init = f"file://{tmp_path / 'store'}"
+    mp.start_processes(_ranks_worker, args=(init, mode, queue), nprocs=2, start_method="spawn")
+    answers = dict(queue.get(timeout=60) for _ in range(2))
+    if mode == "ok":
+        assert answers == {0: "ok", 1: "ok"}
+    else:
+        what = "identical weights False" if mode == "weights" else "disjoint data shards False"
+        assert all(what in a for a in answers.values()), answers
