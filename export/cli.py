@@ -25,6 +25,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "
                         "on --val-data is within P points")
+    p.add_argument("--max-drift-mm", type=float, default=None,
+                   help="accuracy-aware int8 by pose drift: fall the most damaged layers back to "
+                        "float until the mean ADD between int8 and fp32 poses on --val-data is "
+                        "within this many mm")
     p.add_argument("--val-data", type=Path, help="BOP root for --max-add-drop (default: --calib)")
     p.add_argument("--val-split", default="test")
     p.add_argument("--val-samples", type=int, default=400)
@@ -131,20 +135,31 @@ def run(args: argparse.Namespace) -> int:
         set_metadata(proto, meta)
         write_model_atomic(proto, args.out)
         out8 = int8_path(args.out)
-        if args.max_add_drop is not None:
+        if args.max_add_drop is not None and args.max_drift_mm is not None:
+            raise PoselectrError("pass one budget: --max-add-drop (accuracy points) or "
+                                 "--max-drift-mm (pose drift against fp32)")
+        if args.max_add_drop is not None or args.max_drift_mm is not None:
             from export.accuracy_aware import quantize_with_accuracy_control
 
             val = args.val_data or args.calib
-            evaluate = onnx_evaluator(val, args.val_split, args.val_samples)
-            aa = quantize_with_accuracy_control(args.out, out8, images, idx, evaluate,
-                                                args.max_add_drop, args.calib_method)
+            by_drift = args.max_drift_mm is not None
+            # drift as a score: fp32 scores 0 against itself, int8 minus its drift, so "drop"
+            # is the drift in mm and the same loop serves both budgets
+            evaluate = (onnx_drift_evaluator(val, args.val_split, args.val_samples, args.out)
+                        if by_drift else onnx_evaluator(val, args.val_split, args.val_samples))
+            budget = args.max_drift_mm if by_drift else args.max_add_drop
+            aa = quantize_with_accuracy_control(args.out, out8, images, idx, evaluate, budget,
+                                                args.calib_method)
             res = aa.result
-            report["accuracy_aware"] = {"fp32_accuracy": aa.fp32_accuracy,
-                                        "int8_accuracy": aa.int8_accuracy, "drop": aa.drop,
+            report["accuracy_aware"] = {"budget": "drift_mm" if by_drift else "add_points",
+                                        "fp32_score": aa.fp32_accuracy,
+                                        "int8_score": aa.int8_accuracy, "drop": aa.drop,
                                         "fell_back": aa.fell_back, "trials": aa.trials,
-                                        "within_budget": aa.drop <= args.max_add_drop}
-            print(f"accuracy-aware: fp32 {aa.fp32_accuracy:.1f}%, int8 {aa.int8_accuracy:.1f}% "
-                  f"(drop {aa.drop:.2f} pts, budget {args.max_add_drop}); fell back: "
+                                        "within_budget": aa.drop <= budget}
+            what = (f"mean ADD drift against fp32 {aa.drop:.2f} mm (budget {budget} mm)" if by_drift
+                    else f"fp32 {aa.fp32_accuracy:.1f}%, int8 {aa.int8_accuracy:.1f}% "
+                         f"(drop {aa.drop:.2f} pts, budget {budget})")
+            print(f"accuracy-aware: {what}; {len(aa.trials)} trials; fell back: "
                   f"{aa.fell_back or 'none'}")
         else:
             from export.quantize import quantize_int8
@@ -161,6 +176,37 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_bytes(rep, lambda f: f.write(text.encode()))  # no half report after a kill
     print(f"report: {rep} ({report['seconds']:.1f} s)")
     return 0
+
+
+def onnx_drift_evaluator(root: Path, split: str, samples: int, reference: Path):
+    """model path -> minus the mean ADD [mm] between its poses and `reference`'s (fp32) on
+    `samples` crops of a BOP split: 0 for the reference itself, as `onnx_evaluator`'s scale
+    would say "no drop"."""
+    from export.parity import drift
+    from poselectr.commands.common import eval_dataset, model_points
+    from poselectr.evaluate import predict
+    from poselectr.train import iterate
+    from runtime.session import PoseSession
+
+    cache: dict = {}
+
+    def records(path: Path):
+        sess = PoseSession(path, threads=2)
+        meta = sess.metadata
+        if "ds" not in cache:
+            ids = [o.obj_id for o in meta.objects]
+            cache["ds"] = eval_dataset(root, split, ids, meta.input_size, meta.translation, samples)
+            cache["points"] = model_points(cache["ds"].reader, ids)
+        return predict(sess.infer, iterate(cache["ds"]), meta.translation, meta.rotation)
+
+    def evaluate(path: Path) -> float:
+        if Path(path) == Path(reference):
+            return 0.0
+        if "ref" not in cache:
+            cache["ref"] = records(reference)
+        return -drift(cache["ref"], records(path), cache["points"])["all"]["add_mm_mean"]
+
+    return evaluate
 
 
 def onnx_evaluator(root: Path, split: str, samples: int):

@@ -76,3 +76,29 @@ def test_the_worst_nodes_fall_back_first(tmp_path, monkeypatch):
     res = quantize_with_accuracy_control(fp32, tmp_path / "m.int8.onnx", imgs, idx, evaluate,
                                          max_drop=0.0, step=2, max_trials=5)
     assert res.fell_back == worst and res.drop == 0.0  # two trials of two nodes, worst first
+
+
+def test_drift_budget_scores_pose_drift_against_fp32(small_bop, tmp_path):
+    """`export --max-drift-mm` runs the same loop on minus the mean ADD between the file's
+    poses and fp32's: zero for fp32 (and any file computing the same), positive drift for int8."""
+    import shutil
+
+    from export.cli import onnx_drift_evaluator
+    from export.quantize import quantize_int8
+
+    cfg = make_config("edge", num_objects=3, input_size=64, dim=32, heads=2, head_hidden=32)
+    torch.manual_seed(2)
+    objects = tuple(ObjectInfo(i, n, 0.1, False, (-0.05,) * 3, (0.1,) * 3)
+                    for i, n in ((1, "block"), (2, "can"), (3, "ell")))
+    fp32 = tmp_path / "m.onnx"
+    export_onnx(build_model(cfg.model).eval(), ModelMetadata(input_size=64, objects=objects), fp32)
+    evaluate = onnx_drift_evaluator(small_bop, "test", 12, fp32)
+    assert evaluate(fp32) == 0.0
+    same = tmp_path / "copy.onnx"
+    shutil.copy(fp32, same)
+    assert evaluate(same) == 0.0
+    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    int8 = tmp_path / "m.int8.onnx"
+    quantize_int8(fp32, int8, imgs, np.arange(8) % 3, "minmax")
+    drift_mm = -evaluate(int8)
+    assert np.isfinite(drift_mm) and drift_mm > 1e-4  # random weights: small, never zero
