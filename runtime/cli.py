@@ -38,6 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--box", action="append", default=[], metavar="OBJ_ID,x,y,w,h",
         help="a box for every frame (repeatable); with no boxes the whole frame is one crop",
     )
+    parser.add_argument(
+        "--track", action=argparse.BooleanOptionalAction, default=None,
+        help="follow each object from its pose: a box starts a track, later frames crop where the "
+             "last pose puts the object, and a lost track restarts from the next box given; "
+             "boxes-file entries for a frame re-anchor tracks, --box and \"*\" only start them "
+             "(default: on when boxes are given)",
+    )
     parser.add_argument("--threads", type=int, default=2, help="inference threads (0: one per core)")
     parser.add_argument(
         "--providers", default="CPUExecutionProvider",
@@ -164,6 +171,9 @@ def run(args: argparse.Namespace) -> int:
     )
     session.warmup()  # so the first frame's timings measure the model, not its first run
     meta = session.metadata
+    if args.track and not (args.boxes or args.box):
+        raise PoselectrError("--track needs a box to start from: pass --box OBJ_ID,x,y,w,h or "
+                             "--boxes FILE (an entry for the first frame is enough)")
     if args.boxes:
         schedule: BoxSchedule | None = BoxSchedule.load(args.boxes)
     elif args.box:
@@ -179,6 +189,11 @@ def run(args: argparse.Namespace) -> int:
     if schedule is not None:
         for obj_id in sorted(schedule.obj_ids):
             meta.object_index(obj_id)  # fail before opening the camera, not at frame 1000
+    tracker = None
+    if schedule is not None and args.track is not False:
+        from runtime.tracking import PoseTracker
+
+        tracker = PoseTracker(meta.objects)
 
     intrinsics = None
     if args.intrinsics:
@@ -234,9 +249,16 @@ def run(args: argparse.Namespace) -> int:
                 pipeline = PosePipeline(session, intrinsics, undistort=not args.no_undistort)
             boxes = schedule.for_frame(frame.index) if schedule is not None else None
             try:
+                if tracker is not None:
+                    # a boxes-file entry for this very frame is a fresh detection: it re-anchors
+                    boxes = tracker.boxes(boxes, override=frame.index in schedule.per_frame)
                 poses = pipeline.process(frame, boxes)
             except PoselectrError as e:
                 raise PoselectrError(f"frame {frame.index}: {e}") from None
+            lost = []
+            if tracker is not None:
+                h, w = pipeline.last_image.shape[:2]
+                lost = tracker.update(poses, pipeline.last_K, w, h)
             timings = pipeline.last_timings
             if out is not None:
                 record = {
@@ -247,6 +269,8 @@ def run(args: argparse.Namespace) -> int:
                 }
                 if frame.path:
                     record["path"] = frame.path
+                if tracker is not None:
+                    record["tracks"] = tracker.states()
                 out.write(json.dumps(record) + "\n")
             if printing:
                 print(
@@ -255,6 +279,8 @@ def run(args: argparse.Namespace) -> int:
                 )
                 for p in poses:
                     print(_format_pose(p))
+                for tr in lost:
+                    print(f"  obj {tr.obj_id}: track lost ({tr.reason}); the next box given restarts it")
             # invalid poses have NaN R, t: reported above, never drawn as if they were poses
             valid = [p for p in poses if p.valid]
             if logger is not None:
@@ -263,6 +289,8 @@ def run(args: argparse.Namespace) -> int:
                     {s: getattr(timings, s) for s in STAGES},
                     gt_poses=_gt_poses(frame, meta) if frame.gt else None,
                 )
+                if tracker is not None:
+                    logger.log_tracker(frame.index, tracker.states(), meta.objects)
             if draw is not None:
                 drawn = draw(pipeline.last_image, valid, pipeline.last_K, meta.objects)
                 if video is not None:

@@ -11,6 +11,8 @@ logged exactly as the model-to-camera (R, t [m]) they are, in OpenCV axes)::
     metrics/fps                         frames per second between distinct frames (wall clock)
     metrics/latency_ms/<track>/<stage>  the caller's stage timings [ms]
     metrics/add_mm/<track>/<name>       ADD (ADD-S for symmetric objects) against ground truth [mm]
+    world/camera/image/tracker/<name>   Boxes2D: a tracked object's next crop box, labelled with its state
+    metrics/tracking/<name>             1 while the object is tracked, 0 once its track is lost
 
 A *track* is one source of poses ("pytorch", "onnx_fp32", "onnx_int8", ...; ground truth is the
 track "gt"). Several tracks logged for the same frame index share the frame and its timeline
@@ -417,6 +419,26 @@ class RerunLogger:
                 self.rec.log(path, rr.Clear(recursive=True))
             self._live2d[track] = now2d
         return names
+
+    def log_tracker(self, frame_index: int, states: Iterable[Mapping], objects: ObjectsLike) -> None:
+        """Log the tracker's state (`runtime.tracking.PoseTracker.states`): each track's box for
+        the next frame on the image, labelled ``name: state`` (and why it was lost), and a 0/1
+        scalar per object. Boxes of lost tracks are cleared."""
+        rr = self._rr
+        lookup = object_lookup(objects)
+        self.rec.set_time("frame", sequence=int(frame_index))
+        for st in states:
+            obj = lookup.get(int(st["obj_id"]))
+            name = entity_name(obj.name if obj is not None else str(st["obj_id"]))
+            alive = st["state"] != "lost"
+            self.rec.log(f"metrics/tracking/{name}", rr.Scalars(1.0 if alive else 0.0))
+            path = f"world/camera/image/tracker/{name}"
+            if alive:
+                label = f"{name}: {st['state']}"
+                self.rec.log(path, rr.Boxes2D(array=[st["box"]], array_format=rr.Box2DFormat.XYWH,
+                                              labels=[label], colors=[track_colour("tracker")]))
+            else:
+                self.rec.log(path, rr.Clear(recursive=False))
 
     @staticmethod
     def _corner_adds(

@@ -1,7 +1,8 @@
 """`poselectr demo`: the shipped int8 edge model on a rendered moving scene, no camera needed.
 
 Frames come from `SyntheticSource` (OpenGL, with ground truth); boxes are the visible pixels a
-detector would box; the torch-free runtime (`PosePipeline`) estimates the poses; each pose is
+detector would box, every frame, or with ``--track`` on the first frame only (then each box
+follows its object's pose, `runtime.tracking`); the torch-free runtime (`PosePipeline`) estimates the poses; each pose is
 scored against the ground truth (ADD, or ADD-S for symmetric objects, over the mesh) and
 everything is logged to Rerun (`demo.rrd`, or a spawned viewer).
 """
@@ -29,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spawn", action="store_true", help="spawn the Rerun viewer instead of saving")
     p.add_argument("--no-rerun", action="store_true", help="log nothing to Rerun")
     p.add_argument("--overlay", type=Path, help="save a PNG strip of a few frames with poses drawn")
+    p.add_argument("--track", action="store_true",
+                   help="boxes from the first frame only; later ones follow the poses "
+                        "(runtime.tracking); lost objects count as misses")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-frame lines")
 
 
@@ -64,6 +68,11 @@ def run(args: argparse.Namespace) -> int:
     source = SyntheticSource(meshes, obj_ids=[o.obj_id for o in known], frames=args.frames,
                              seed=args.seed)
     pipeline = PosePipeline(session)
+    tracker = None
+    if args.track:
+        from runtime.tracking import PoseTracker
+
+        tracker = PoseTracker(meta.objects)
     logger = None
     if not args.no_rerun:
         from viz.rerun_log import RerunLogger
@@ -77,9 +86,23 @@ def run(args: argparse.Namespace) -> int:
     log_ms = []
     try:
         for frame in source:
-            poses = pipeline.process(frame, source.boxes_for(frame))
+            visible = source.boxes_for(frame)
+            if tracker is None:
+                poses = pipeline.process(frame, visible)
+            else:
+                poses = pipeline.process(frame, tracker.boxes(visible if frame.index == 0 else []))
+                h, w = frame.image.shape[:2]
+                tracker.update(poses, pipeline.last_K, w, h)
+                # scored like the per-frame boxes: every visible object once, a lost one a miss
+                seen = {p.obj_id for p in poses}
+                missed = [obj_id for obj_id, _ in visible if obj_id not in seen]
+                shown = {obj_id for obj_id, _ in visible}
+                poses = [p for p in poses if p.obj_id in shown]
+                errors.extend((np.inf, info[obj_id].diameter) for obj_id in missed)
             gt = {g.obj_id: g for g in frame.gt}
             add_mm, parts = {}, []
+            if tracker is not None:
+                parts += [f"{info[i].name}: lost" for i in missed]
             for p in poses:
                 g = gt[p.obj_id]
                 o = info[p.obj_id]
@@ -101,6 +124,8 @@ def run(args: argparse.Namespace) -> int:
                 logger.log_frame(frame.index, frame.image, frame.K, [p for p in poses if p.valid],
                                  list(meta.objects), pipeline.last_timings.as_dict(),
                                  gt_poses=gts, track=f"onnx_{meta.precision}", add_mm=add_mm)
+                if tracker is not None:
+                    logger.log_tracker(frame.index, tracker.states(), list(meta.objects))
                 log_ms.append((time.perf_counter() - start) * 1000.0)
             if args.overlay and frame.index % max(args.frames // 4, 1) == 0 and len(overlay_frames) < 4:
                 from viz.overlay import draw_poses
@@ -118,6 +143,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"\nmean ADD(-S) {finite.mean() * 1000:.1f} mm; ADD(-S) 0.1d accuracy {acc:.1f}% over "
           f"{len(e)} poses")
     print(pipeline.stats.summary())
+    if tracker is not None:
+        lost = [t for t in tracker.tracks.values() if not t.alive]
+        why = "; ".join(f"{info[t.obj_id].name}: {t.reason}" for t in lost)
+        print(f"tracking: {len(tracker.tracks) - len(lost)} of {len(tracker.tracks)} tracks alive "
+              f"at the end{'; lost ' + why if lost else ''}")
     if log_ms:
         print(f"rerun logging {np.mean(log_ms):.2f} ms/frame; wall clock "
               f"{len(log_ms) / elapsed:.1f} FPS including rendering and logging")

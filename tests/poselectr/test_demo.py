@@ -1,5 +1,7 @@
 """The demo runs end to end on a rendered scene and refuses models it cannot show."""
 
+import re
+
 import torch
 
 from export.onnx_export import export_onnx
@@ -35,3 +37,21 @@ def test_demo_refuses_unknown_objects_and_missing_model(tmp_path, capsys):
     assert "none of the built-in synthetic objects" in capsys.readouterr().err
     assert main(["demo", "--model", str(tmp_path / "nope.onnx")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_demo_track_scores_lost_objects_as_misses(tmp_path, capsys):
+    model = _model(tmp_path, ["block", "can"])
+    assert main(["demo", "--model", str(model), "--frames", "4", "--track", "--rrd",
+                 str(tmp_path / "t.rrd")]) == 0
+    out = capsys.readouterr().out
+    assert "over 8 poses" in out  # 2 visible objects x 4 frames, lost or not
+    assert re.search(r"tracking: \d of 2 tracks alive at the end", out)
+
+
+def test_shipped_model_keeps_every_track_over_300_demo_frames(capsys):
+    """One box per object on the first frame; the shipped int8 model's poses carry the boxes
+    through the whole moving scene (docs/BENCHMARKS.md has tracked vs per-frame boxes)."""
+    assert main(["demo", "--frames", "300", "--track", "--no-rerun", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "tracking: 3 of 3 tracks alive at the end" in out, out[-600:]
+    assert "over 900 poses" in out

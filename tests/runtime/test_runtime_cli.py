@@ -57,7 +57,8 @@ def read_jsonl(path):
 def test_json_lines_carry_the_known_poses(setup, capsys):
     out = setup["tmp"] / "poses.jsonl"
     rc = run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
-                  "--box", "1," + ",".join(str(v) for v in BOX1), "--json-out", str(out), "-q"])
+                  "--box", "1," + ",".join(str(v) for v in BOX1), "--json-out", str(out), "-q",
+                  "--no-track"])
     assert rc == 0
     records = read_jsonl(out)
     assert [r["frame"] for r in records] == [0, 1, 2]
@@ -83,13 +84,50 @@ def test_boxes_file_per_frame_and_default(setup, capsys):
         "2": [],
     }))
     rc = run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
-                  "--boxes", str(boxes), "--json-out", "-"])
+                  "--boxes", str(boxes), "--json-out", "-", "--no-track"])
     assert rc == 0
     records = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [[p["obj_id"] for p in r["poses"]] for r in records] == [[1], [2, 1], []]
+    assert "tracks" not in records[0]
     p2 = records[1]["poses"][0]
     assert p2["score"] == 0.5
     np.testing.assert_allclose(p2["t"], setup["poses"][2][1], atol=1e-6)
+
+
+def test_tracking_is_on_when_boxes_are_given(setup, capsys):
+    """The box starts a track: later frames crop where the last pose puts the object (here the
+    table model's fixed pose, so the track settles on that pose's box), not at the given box."""
+    rrd = setup["tmp"] / "track.rrd"
+    rc = run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
+                  "--box", "1," + ",".join(str(v) for v in BOX1), "--json-out", "-",
+                  "--rerun", f"save:{rrd}"])
+    assert rc == 0
+    records = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    # (the table model answers one code whatever the crop, so its pose moves with the box; a
+    # real model's would not: only the first two frames' states say something here)
+    assert [r["tracks"][0]["state"] for r in records[:2]] == ["tracking"] * 2
+    assert records[0]["poses"][0]["box"] == list(BOX1)
+    assert records[1]["poses"][0]["box"] != list(BOX1)
+    # frame 1's box is centred where frame 0's pose puts the object's 3D box centre
+    import runtime.session as session
+    from runtime.geometry import project_points
+
+    meta = session.PoseSession(setup["model"]).metadata
+    R, t = np.array(records[0]["poses"][0]["R"]), np.array(records[0]["poses"][0]["t"])
+    o = meta.objects[0]
+    centre = np.asarray(o.bbox_min) + 0.5 * np.asarray(o.bbox_size)
+    uv = project_points(centre[None], R, t, CameraIntrinsics.load(setup["cam"]).K)[0]
+    x, y, w, h = records[1]["poses"][0]["box"]
+    np.testing.assert_allclose([x + w / 2, y + h / 2], uv, atol=1e-2)
+    from rerun.chunk import RrdReader
+
+    paths = set(RrdReader(rrd).stream().collect().schema().entity_paths())
+    assert {"/metrics/tracking/obj_000001", "/world/camera/image/tracker/obj_000001"} <= paths
+
+
+def test_track_without_a_box_is_refused(setup, capsys):
+    with pytest.raises(PoselectrError, match="--track needs a box to start from"):
+        run_cli(["--model", setup["model"], "--source", setup["frames"], "--track"])
 
 
 def test_printed_poses(setup, capsys):
@@ -176,7 +214,8 @@ def test_rerun_recording(setup):
     pytest.importorskip("viz.rerun_log")
     rrd = setup["tmp"] / "run.rrd"
     assert run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
-                    "--box", "1," + ",".join(str(v) for v in BOX1), "--rerun", f"save:{rrd}", "-q"]) == 0
+                    "--box", "1," + ",".join(str(v) for v in BOX1), "--rerun", f"save:{rrd}", "-q",
+                    "--no-track"]) == 0
     assert rrd.stat().st_size > 1000
     # The recording holds the poses the runtime computed, at every frame.
     from rerun.chunk import RrdReader

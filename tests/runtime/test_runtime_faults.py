@@ -205,7 +205,8 @@ def test_intrinsics_of_another_resolution_are_scaled(rig, capsys, scale):
     save_opencv(other, path)
     out = rig["tmp"] / "poses.jsonl"
     rc, err, _ = run_cli(capsys, "--model", str(rig["model"]), "--source", str(rig["frames"]),
-                         "--intrinsics", str(path), "--box", BOX_ARG, "--json-out", str(out), "-q")
+                         "--intrinsics", str(path), "--box", BOX_ARG, "--json-out", str(out), "-q",
+                         "--no-track")
     assert rc == 0, err
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(records) == 3

@@ -88,7 +88,10 @@ def test_runtime_runs_without_torch_onnx_trimesh_rerun(tmp_path, helpers):
         np.testing.assert_allclose(pose["t"], t, atol=1e-6)
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(lines) == 2
-    np.testing.assert_allclose(lines[1]["poses"][0]["t"], t, atol=1e-6)
+    np.testing.assert_allclose(lines[0]["poses"][0]["t"], t, atol=1e-6)
+    # the CLI tracked from the box (runtime/tracking.py runs without torch too): frame 1 was
+    # cropped where frame 0's pose put the object, not at the given box
+    assert lines[1]["tracks"][0]["obj_id"] == 1 and lines[1]["poses"][0]["box"] != [380, 180, 80, 70]
 
 
 def _imports(path: Path) -> list[tuple[str, int]]:

@@ -1,0 +1,248 @@
+"""Tracking by pose: the crop box of frame n+1 comes from the pose estimated in frame n.
+
+A detection (``--box``, a boxes-file entry, a detector) starts a track for its object; from then
+on the object's box comes from its last pose (centred on the projection of its 3D box centre,
+sized by its diameter at the pose's depth: `TrackerConfig.size`), so a live camera needs one box
+per object, not one per frame. That size is not the silhouette box a detector draws, by a factor
+that depends on the object and how it is seen; each track measures the factor once, on its first
+pose, against the box that started it, and keeps every later box at the starting box's scale.
+
+A track is dropped (state ``lost``, with the reason) when its pose is invalid, when its box
+leaves the frame, or when the object jumps further than `TrackerConfig.max_jump` diameters in
+one frame; the next detection of that object restarts it. A single bad pose is not yet a lost
+object: up to `TrackerConfig.patience` frames in a row of invalid or jumping poses keep the last
+good box (state ``coasting``) before the track is dropped. One track per object id.
+
+Pure numpy: no torch, no OpenCV.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from runtime.errors import PoselectrError
+from runtime.geometry import project_points
+from runtime.metadata import ObjectInfo
+from runtime.postprocess import Detection, Pose
+
+STARTED, TRACKING, COASTING, LOST = "started", "tracking", "coasting", "lost"
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """How boxes follow poses.
+
+    Attributes:
+        velocity: predict the next box with the last frame-to-frame motion of the box (constant
+            velocity in pixels and scale), else reuse the box of the last pose.
+        max_jump: drop a track whose translation moves more than this many object diameters
+            between two frames (a pose that jumps is a pose gone wrong, not a fast object).
+        min_inside: drop a track when less than this fraction of its box lies in the frame.
+        patience: consecutive frames of invalid or jumping poses a track survives on its last
+            good box (0: drop at the first).
+        size: how a pose sizes the next box. ``depth`` (default): the side is the object's
+            diameter seen at the pose's depth (f d / z) and the centre is the projection of its 3D
+            box centre, so a wrong rotation moves neither; ``pose``: the projected 3D box at the
+            pose's rotation too (follows an object that turns end-on, but takes the rotation's
+            errors into the box: on the demo's tuning scene, seed 1, 35% tracked ADD(-S) against
+            44% for ``depth``). Either is kept at the starting box's scale.
+        scale_range: bounds of the per-track factor (detector box side / the size above); a
+            first pose whose box is off by more is not trusted to set it.
+    """
+
+    velocity: bool = True
+    max_jump: float = 1.0
+    min_inside: float = 0.5
+    patience: int = 2
+    size: str = "depth"
+    scale_range: tuple[float, float] = (0.2, 1.5)
+
+    def __post_init__(self) -> None:
+        if not self.max_jump > 0:
+            raise PoselectrError(f"max_jump must be positive (object diameters), got {self.max_jump}")
+        if self.size not in ("depth", "pose"):
+            raise PoselectrError(f"size is 'depth' or 'pose', got {self.size!r}")
+        if self.patience < 0:
+            raise PoselectrError(f"patience counts frames (>= 0), got {self.patience}")
+        if not 0.0 < self.min_inside <= 1.0:
+            raise PoselectrError(f"min_inside is a fraction in (0, 1], got {self.min_inside}")
+
+
+@dataclass
+class Track:
+    """One object's track.
+
+    Attributes:
+        obj_id: the object.
+        state: ``started`` (box from a detection, no pose yet), ``tracking``, ``coasting`` (the
+            last pose was rejected; the box is the last good one) or ``lost``.
+        box: (x, y, w, h) [px] the box to crop in the next frame.
+        poses: poses estimated since the track (re)started.
+        restarts: how many times a detection restarted it after it was lost.
+        reason: why it was lost (empty otherwise).
+    """
+
+    obj_id: int
+    state: str
+    box: tuple[float, float, float, float]
+    poses: int = 0
+    restarts: int = 0
+    reason: str = ""
+    misses: int = 0  # consecutive rejected poses
+    scale: float | None = None  # detector box / projected 3D box, measured on the first pose
+    t: np.ndarray | None = field(default=None, repr=False)  # last translation [m]
+    measured: np.ndarray | None = field(default=None, repr=False)  # last pose's (cx, cy, log side)
+
+    @property
+    def alive(self) -> bool:
+        return self.state != LOST
+
+    def to_dict(self) -> dict:
+        """JSON-ready: obj_id, state, box, poses, restarts, reason."""
+        return {"obj_id": self.obj_id, "state": self.state, "box": [round(v, 2) for v in self.box],
+                "poses": self.poses, "restarts": self.restarts, "reason": self.reason or None}
+
+
+def projected_box(obj: ObjectInfo, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Axis-aligned box (x, y, w, h) [px] of the object's 3D bounding box at pose (R, t [m])."""
+    uv = project_points(np.asarray(obj.corners()), R, t, K)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
+
+
+def _centre_side(box: Sequence[float]) -> np.ndarray:
+    x, y, w, h = box
+    return np.array([x + 0.5 * w, y + 0.5 * h, max(w, h)])
+
+
+def _inside_fraction(box: Sequence[float], width: int, height: int) -> float:
+    x, y, w, h = box
+    iw = max(0.0, min(x + w, width) - max(x, 0.0))
+    ih = max(0.0, min(y + h, height) - max(y, 0.0))
+    return iw * ih / (w * h) if w > 0 and h > 0 else 0.0
+
+
+class PoseTracker:
+    """Boxes for the next frame from this frame's poses (see the module doc).
+
+    Use per frame: ``boxes = tracker.boxes(detections)``, run the pipeline on `boxes`, then
+    ``tracker.update(poses, K, width, height)``.
+
+    Args:
+        objects: the model's objects (for their 3D boxes and diameters).
+        config: see `TrackerConfig`.
+    """
+
+    def __init__(self, objects: Iterable[ObjectInfo], config: TrackerConfig | None = None) -> None:
+        self.objects = {o.obj_id: o for o in objects}
+        self.config = config or TrackerConfig()
+        self.tracks: dict[int, Track] = {}
+
+    def boxes(self, detections: Iterable[Detection | tuple] = (), override: bool = False) -> list[Detection]:
+        """This frame's boxes: a detection's for each object without a live track (starting or
+        restarting it), every live track's for the others.
+
+        Args:
+            detections: boxes given for this frame.
+            override: the detections are fresh measurements of this frame (a detector's, or a
+                boxes-file entry for this frame): they restart the tracks of their objects even
+                when alive. Without it (``--box``, a boxes file's ``"*"``) they only start tracks.
+
+        Returns:
+            The given detections that were used, in their order, then the other live tracks'.
+
+        Raises:
+            PoselectrError: a detection of an object the model does not know, or without a box.
+        """
+        used: list[int] = []
+        for d in detections:
+            det = d if isinstance(d, Detection) else Detection(*d)
+            if det.obj_id not in self.objects:
+                known = ", ".join(str(i) for i in self.objects)
+                raise PoselectrError(f"a box names object {det.obj_id}, which the model does not "
+                                     f"know ({known})")
+            if det.box is None:
+                raise PoselectrError("tracking needs a box to start from, not a whole-frame crop")
+            old = self.tracks.get(det.obj_id)
+            if old is not None and old.alive and not override:
+                continue
+            restarts = 0 if old is None else old.restarts + (0 if old.alive else 1)
+            self.tracks.pop(det.obj_id, None)
+            self.tracks[det.obj_id] = Track(det.obj_id, STARTED, tuple(float(v) for v in det.box),
+                                            restarts=restarts)
+            used.append(det.obj_id)
+        rest = [i for i, tr in self.tracks.items() if tr.alive and i not in used]
+        return [Detection(i, self.tracks[i].box) for i in used + rest]
+
+    def update(self, poses: Iterable[Pose], K: np.ndarray, width: int, height: int) -> list[Track]:
+        """Move each live track to the box of its object's pose in this frame, or drop it.
+
+        Args:
+            poses: the poses the pipeline returned for `boxes()`'s boxes.
+            K: (3, 3) camera matrix [px] they were decoded with.
+            width, height: the frame size [px].
+
+        Returns:
+            The tracks lost in this frame.
+        """
+        cfg = self.config
+        lost_before = {i for i, tr in self.tracks.items() if not tr.alive}
+        for pose in poses:
+            tr = self.tracks.get(pose.obj_id)
+            if tr is None or not tr.alive:
+                continue
+            obj = self.objects[pose.obj_id]
+            if not pose.valid:
+                self._reject(tr, f"invalid pose ({pose.reason})")
+                continue
+            t = np.asarray(pose.t, dtype=np.float64)
+            if tr.t is not None and np.linalg.norm(t - tr.t) > cfg.max_jump * obj.diameter:
+                self._reject(tr, f"pose jumped {np.linalg.norm(t - tr.t) * 1000:.0f} mm in one frame")
+                continue
+            proj = projected_box(obj, pose.R, t, K)
+            if not np.all(np.isfinite(proj)) or proj[2] <= 0 or proj[3] <= 0:
+                self._lose(tr, "the pose projects to no box")
+                continue
+            cs = _centre_side(proj)
+            if cfg.size == "depth":
+                centre = np.asarray(obj.bbox_min) + 0.5 * np.asarray(obj.bbox_size)
+                cs[:2] = project_points(centre[None], pose.R, t, K)[0]
+                cs[2] = 0.5 * (K[0, 0] + K[1, 1]) * obj.diameter / t[2]
+            if tr.scale is None:
+                ratio = max(tr.box[2], tr.box[3]) / cs[2]
+                tr.scale = float(np.clip(ratio, *cfg.scale_range))
+            cs[2] *= tr.scale
+            measured = np.array([cs[0], cs[1], np.log(cs[2])])
+            # constant velocity in (centre, log side): the motion between the last two poses
+            nxt = measured + (measured - tr.measured) if cfg.velocity and tr.measured is not None \
+                else measured
+            side = float(np.exp(nxt[2]))
+            box = (float(nxt[0] - 0.5 * side), float(nxt[1] - 0.5 * side), side, side)
+            if _inside_fraction(box, width, height) < cfg.min_inside:
+                self._lose(tr, "its box left the frame")
+                continue
+            tr.box, tr.t, tr.measured, tr.state = box, t, measured, TRACKING
+            tr.poses, tr.misses, tr.reason = tr.poses + 1, 0, ""
+        return [tr for i, tr in self.tracks.items() if not tr.alive and i not in lost_before]
+
+    @staticmethod
+    def _lose(tr: Track, reason: str) -> None:
+        tr.state, tr.reason = LOST, reason
+
+    def _reject(self, tr: Track, reason: str) -> None:
+        """A pose not to follow: coast on the last good box, or drop after `patience` of them."""
+        tr.misses += 1
+        if tr.misses > self.config.patience or tr.measured is None:
+            self._lose(tr, reason)
+        else:
+            tr.state, tr.reason = COASTING, reason
+            # no velocity while coasting: the motion that led here is what went wrong
+            side = float(np.exp(tr.measured[2]))
+            tr.box = (float(tr.measured[0] - 0.5 * side), float(tr.measured[1] - 0.5 * side), side, side)
+
+    def states(self) -> list[dict]:
+        """Every track as `Track.to_dict`, in obj_id order."""
+        return [self.tracks[i].to_dict() for i in sorted(self.tracks)]

@@ -1,0 +1,168 @@
+"""Tracking by pose: boxes follow poses, tracks are dropped for the right reasons and restart."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.errors import PoselectrError
+from runtime.metadata import ObjectInfo
+from runtime.postprocess import Pose
+from runtime.tracking import COASTING, LOST, STARTED, TRACKING, PoseTracker, TrackerConfig, projected_box
+
+K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+W, H = 640, 480
+CUBE = ObjectInfo(1, "cube", 0.17, False, (-0.05, -0.05, -0.05), (0.1, 0.1, 0.1))
+BAR = ObjectInfo(2, "bar", 0.25, False, (-0.1, -0.02, -0.02), (0.2, 0.04, 0.04))
+
+
+def _pose(obj: ObjectInfo, t, R=np.eye(3), valid=True) -> Pose:
+    return Pose(obj.obj_id, obj.name, np.asarray(R, float), np.asarray(t, float), None, (0, 0, 0),
+                valid=valid, reason="" if valid else "behind the camera")
+
+
+def _centre_side(box):
+    x, y, w, h = box
+    return np.array([x + w / 2, y + h / 2, max(w, h)])
+
+
+def _detection(obj, t, shrink=0.8):
+    """A detector's box: tighter than the projected 3D box, on the same centre."""
+    x, y, w, h = projected_box(obj, np.eye(3), np.asarray(t, float), K)
+    return obj.obj_id, (x + (1 - shrink) * w / 2, y + (1 - shrink) * h / 2, shrink * w, shrink * h)
+
+
+def _motion(k):
+    return np.array([-0.15 + 0.012 * k, 0.02 - 0.004 * k, 0.7])
+
+
+def test_boxes_follow_constant_motion_at_the_detectors_scale():
+    tracker = PoseTracker([CUBE], TrackerConfig(size="pose"))
+    det = _detection(CUBE, _motion(0))
+    for k in range(8):  # (beyond, the right edge's extreme corner switches: a kink in the motion)
+        (box,) = tracker.boxes([det])  # given every frame, like --box: only the first one starts it
+        if k == 0:
+            assert box.box == det[1]
+        elif k >= 2:  # constant velocity needs two poses; from then the prediction is exact
+            want = _centre_side(projected_box(CUBE, np.eye(3), _motion(k), K))
+            want[2] *= 0.8
+            got = _centre_side(box.box)
+            np.testing.assert_allclose(got[:2], want[:2], atol=1e-6)
+            # the side is extrapolated in log scale; perspective makes the true one not quite so
+            np.testing.assert_allclose(got[2], want[2], rtol=1e-3)
+        tracker.update([_pose(CUBE, _motion(k))], K, W, H)
+        assert tracker.tracks[1].state == TRACKING and tracker.tracks[1].restarts == 0
+    assert tracker.tracks[1].poses == 8
+
+
+def test_without_velocity_the_box_is_last_frames():
+    tracker = PoseTracker([CUBE], TrackerConfig(velocity=False, size="pose"))
+    tracker.boxes([_detection(CUBE, _motion(0))])
+    for k in range(3):
+        tracker.update([_pose(CUBE, _motion(k))], K, W, H)
+    (box,) = tracker.boxes()
+    want = _centre_side(projected_box(CUBE, np.eye(3), _motion(2), K))
+    np.testing.assert_allclose(_centre_side(box.box)[:2], want[:2], atol=1e-6)
+
+
+def test_a_rotating_object_gets_the_box_of_its_pose():
+    """The box comes from the pose, rotation included: a bar turning end-on shrinks its box."""
+    tracker = PoseTracker([BAR], TrackerConfig(velocity=False, size="pose"))
+    t = np.array([0.0, 0.0, 0.6])
+    tracker.boxes([_detection(BAR, t, shrink=1.0)])
+    tracker.update([_pose(BAR, t)], K, W, H)
+    wide = tracker.tracks[2].box[2]
+    turn = np.array([[0, 0, 1.0], [0, 1, 0], [-1, 0, 0]])  # the long x axis onto the optical axis
+    tracker.update([_pose(BAR, t, R=turn)], K, W, H)
+    assert tracker.tracks[2].box[2] < 0.4 * wide
+
+
+def test_depth_sizing_ignores_the_rotation_and_scales_with_depth():
+    """The default: a wrong rotation moves neither the box's centre nor its side; twice as far
+    away, half the side."""
+    tracker = PoseTracker([BAR], TrackerConfig(velocity=False))
+    t = np.array([0.05, 0.0, 0.6])
+    tracker.boxes([_detection(BAR, t, shrink=1.0)])
+    tracker.update([_pose(BAR, t)], K, W, H)
+    first = _centre_side(tracker.tracks[2].box)
+    turn = np.array([[0, 0, 1.0], [0, 1, 0], [-1, 0, 0]])
+    tracker.update([_pose(BAR, t, R=turn)], K, W, H)
+    np.testing.assert_allclose(_centre_side(tracker.tracks[2].box), first, atol=1e-6)
+    tracker.update([_pose(BAR, t * [1, 1, 1.1])], K, W, H)  # within a diameter per frame
+    assert _centre_side(tracker.tracks[2].box)[2] == pytest.approx(first[2] / 1.1)
+    x, y, w, h = _detection(BAR, t, shrink=1.0)[1]
+    assert first[2] == pytest.approx(max(w, h))  # at the starting box's scale
+
+
+def test_a_track_leaving_the_frame_is_dropped_and_restarts_from_the_next_box():
+    tracker = PoseTracker([CUBE])
+    det = _detection(CUBE, _motion(0))
+    tracker.boxes([det])
+    lost = []
+    for k in range(60):
+        t = np.array([0.05 * k, 0.0, 0.7])  # 5 cm a frame to the right: out at x ~ 0.37 m
+        lost = tracker.update([_pose(CUBE, t)], K, W, H)
+        if lost:
+            break
+    assert lost and lost[0].obj_id == 1 and 0.3 < 0.05 * k < 0.5
+    assert tracker.tracks[1].state == LOST and "left the frame" in tracker.tracks[1].reason
+    assert tracker.boxes() == []  # nothing to crop until a box is given
+    (box,) = tracker.boxes([det])
+    assert box.box == det[1] and tracker.tracks[1].state == STARTED and tracker.tracks[1].restarts == 1
+
+
+@pytest.mark.parametrize("bad", ["jump", "invalid"])
+def test_bad_poses_coast_on_the_last_box_then_drop(bad):
+    tracker = PoseTracker([CUBE], TrackerConfig(patience=2, size="pose"))
+    tracker.boxes([_detection(CUBE, _motion(0))])
+    tracker.update([_pose(CUBE, _motion(0))], K, W, H)
+    tracker.update([_pose(CUBE, _motion(1))], K, W, H)
+    good_box = tracker.tracks[1].box
+
+    def bad_pose():
+        if bad == "jump":  # 0.2 m > 1 diameter (0.17 m) in one frame
+            return _pose(CUBE, _motion(1) + [0.2, 0.0, 0.0])
+        return _pose(CUBE, [np.nan] * 3, valid=False)
+
+    for _ in range(2):
+        assert tracker.update([bad_pose()], K, W, H) == []
+        assert tracker.tracks[1].state == COASTING
+    # coasting holds the last good measurement (no velocity: that motion led astray)
+    np.testing.assert_allclose(_centre_side(tracker.tracks[1].box)[:2],
+                               _centre_side(projected_box(CUBE, np.eye(3), _motion(1), K))[:2], atol=1e-6)
+    assert tracker.tracks[1].box != good_box
+    # a good pose in between resets the count
+    tracker.update([_pose(CUBE, _motion(2))], K, W, H)
+    assert tracker.tracks[1].state == TRACKING and tracker.tracks[1].misses == 0
+    for _ in range(2):
+        tracker.update([bad_pose()], K, W, H)
+    (lost,) = tracker.update([bad_pose()], K, W, H)
+    assert lost.state == LOST and ("jumped" in lost.reason if bad == "jump" else "invalid" in lost.reason)
+
+
+def test_fresh_detections_re_anchor_a_live_track_and_several_objects_track_at_once():
+    tracker = PoseTracker([CUBE, BAR])
+    t2 = np.array([0.1, 0.05, 0.9])
+    tracker.boxes([_detection(CUBE, _motion(0)), _detection(BAR, t2)])
+    tracker.update([_pose(CUBE, _motion(0)), _pose(BAR, t2)], K, W, H)
+    assert [tr.state for tr in tracker.tracks.values()] == [TRACKING, TRACKING]
+    fresh = (2, (10.0, 20.0, 30.0, 40.0))
+    boxes = tracker.boxes([fresh], override=True)
+    assert [(b.obj_id, b.box) for b in boxes][0] == fresh and boxes[1].obj_id == 1  # fresh first
+    assert tracker.tracks[2].state == STARTED and tracker.tracks[2].restarts == 0
+    again = {b.obj_id: b.box for b in tracker.boxes([(2, (0.0, 0.0, 5.0, 5.0))])}
+    assert again[2] == fresh[1]  # not a fresh one (no override): the live track keeps its box
+
+
+def test_bad_boxes_and_settings_are_one_line_errors():
+    tracker = PoseTracker([CUBE])
+    with pytest.raises(PoselectrError, match="object 7, which the model does not know"):
+        tracker.boxes([(7, (0, 0, 10, 10))])
+    with pytest.raises(PoselectrError, match="needs a box to start from"):
+        tracker.boxes([(1, None)])
+    with pytest.raises(PoselectrError, match="max_jump"):
+        TrackerConfig(max_jump=0)
+    with pytest.raises(PoselectrError, match="patience"):
+        TrackerConfig(patience=-1)
+    with pytest.raises(PoselectrError, match="size is 'depth' or 'pose'"):
+        TrackerConfig(size="sphere")
