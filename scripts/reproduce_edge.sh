@@ -3,8 +3,13 @@
 # docs/RESULTS.md: render the validation and test scenes, train the edge preset (EfficientNet-Lite0
 # from its ImageNet weights, crops rendered online, the point-matching loss, allocentric
 # rotations), evaluate on the held-out test split, export fp32 + int8, run the parity suite.
-# Training: 18 epochs x 600 steps x 32 crops (345,600 crops) in about 80 min on 2 CPU cores; a
-# run stopped by --time-budget or a kill continues exactly with the same command plus --resume.
+# Training, two stages on 2 CPU cores, ~150 min in all; a stage stopped by --time-budget or a kill
+# continues exactly with the same command plus --resume (RESUME=1 resumes both):
+#   1. 18 epochs x 600 steps x 32 crops (345,600 crops, ~72 min), the point-matching loss on the
+#      raw 3x3 output (the first pm recipe);
+#   2. from stage 1's best weights (--init, fresh optimizer), 17 more epochs on new scenes
+#      (--seed 1) with the points matched under the nearest rotation of the output (the default
+#      --pm-rotation projected), which stops the network hedging between look-alike poses.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -13,12 +18,16 @@ P=.venv/bin/poselectr
 [ -f data/synth/synth_info.json ] || $P synth --preset benchmark --train-images 400 --test-images 800 \
   --out data/synth --workers 2
 $P train --data data/synth --preset edge --online 19200 --epochs 18 --steps-per-epoch 600 \
-  --lr 5e-4 --lr-decay 0.83 --patience 0 --workers 1 --threads 2 --val-limit 600 --out runs/edge ${RESUME:+--resume}
-$P eval --checkpoint runs/edge/best.pt --data data/synth --split test --out runs/edge/eval
+  --lr 5e-4 --lr-decay 0.83 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --pm-rotation raw --out runs/edge ${RESUME:+--resume}
+$P train --data data/synth --preset edge --online 19200 --epochs 17 --steps-per-epoch 600 \
+  --lr 3e-4 --lr-decay 0.85 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --init runs/edge/best.pt --seed 1 --time-budget 78 --out runs/edge2 ${RESUME:+--resume}
+$P eval --checkpoint runs/edge2/best.pt --data data/synth --split test --out runs/edge2/eval
 mkdir -p poselectr/assets
-cp runs/edge/best.pt poselectr/assets/edge.pt
+cp runs/edge2/best.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
   --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}"
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test --limit 800 \
-  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge/parity
+  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge2/parity

@@ -50,6 +50,8 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     assert fp32["add_mm_max"] < 0.01, fp32
     assert int8["accuracy_change"] >= -1.0, int8["accuracy_change"]
     assert rc == 0 and report["passed"]
-    # The shipped model is the trained one (29.9% on the benchmark test split, 29.6% on these
-    # scenes; the first model, 13.9%, and an untrained one, ~0, would fail here).
-    assert b["pytorch"]["mean_accuracy"] >= 22.0, b["pytorch"]["mean_accuracy"]
+    # The shipped model is the stage-2 one (38.8% on the benchmark test split, 40.2% on these
+    # scenes; stage 1 alone, 29.6% here, the first model, 13.9%, or an untrained one would fail).
+    assert b["pytorch"]["mean_accuracy"] >= 35.0, b["pytorch"]["mean_accuracy"]
+    # and its int8 file drifts 3.4 mm here (stage 1's 4.8 mm would fail; the goal is 1 mm)
+    assert int8["drift"]["all"]["add_mm_mean"] < 4.0, int8["drift"]["all"]
