@@ -1,0 +1,547 @@
+"""Mutation run: prove that the test suite catches specific, hand-written bugs.
+
+A *mutant* is a copy of the code with one known bug put in by a minimal text edit: `old`, a
+snippet that must occur exactly once in `path`, is replaced by `new`. For each mutant the
+named tests run against the mutated code; the mutant is *killed* when they fail (pytest exits
+1) and *survives* when they pass, which means the suite would not notice that bug. A mutant
+whose `old` no longer occurs exactly once is *stale*: the code moved on and the mutant must
+be updated with it, so a stale mutant fails the run too.
+
+The work happens in a temporary copy of the repository (the git-tracked files plus untracked
+files that git does not ignore), so the working tree is never touched. Each mutated file is
+restored after its run.
+
+Usage (from the repository root; takes several minutes, some mutants run training or the
+benchmark end to end):
+
+    .venv/bin/python tests/mutations.py                  # every mutant
+    .venv/bin/python tests/mutations.py --only a,b       # just these
+    .venv/bin/python tests/mutations.py --list           # what the mutants are, nothing run
+    .venv/bin/python tests/mutations.py --baseline       # first check the tests pass unmutated
+
+Exit status: 0 when every mutant was killed; 1 when any survived, was stale or errored.
+
+Not a pytest module (no test_* functions, and pytest only collects test_*.py files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+TIMEOUT_S = 600  # per mutant
+PACKAGES = ("poselectr", "runtime", "export", "calibration", "viz")
+
+
+@dataclass(frozen=True)
+class Mutant:
+    """One hand-written bug.
+
+    Attributes:
+        name: short identifier (for --only and the report).
+        path: file to mutate, relative to the repository root.
+        old: snippet that occurs exactly once in `path`.
+        new: what replaces it (the bug).
+        tests: pytest node ids or files that must catch the bug, run in this order with -x.
+        why: the bug in words.
+    """
+
+    name: str
+    path: str
+    old: str
+    new: str
+    tests: list[str]
+    why: str
+
+
+@dataclass(frozen=True)
+class Outcome:
+    mutant: Mutant
+    status: str  # "killed", "SURVIVED", "error" or "stale"
+    seconds: float
+    detail: str  # the failing test (killed), or what went wrong (error, stale)
+
+
+MUTANTS: list[Mutant] = [
+    Mutant(
+        "dataset-bgr-crops",
+        "poselectr/data/dataset.py",
+        "crop = cv2.cvtColor(runtime_crop(img, box, S), cv2.COLOR_BGR2RGB)",
+        "crop = runtime_crop(img, box, S)",
+        ["tests/poselectr/data/test_pose_dataset.py"],
+        "training crops stay BGR while the runtime feeds RGB",
+    ),
+    Mutant(
+        "head-by-batch-position",
+        "poselectr/models/head.py",
+        "idx = obj_index.reshape(b, 1, 1).expand(b, 1, 12)",
+        "idx = torch.arange(b, device=x.device).reshape(b, 1, 1).expand(b, 1, 12)",
+        ["tests/poselectr/models/test_poselectr_model.py"],
+        "the object-aware head picks outputs by batch position instead of by object id",
+    ),
+    Mutant(
+        "eval-symmetric-with-add",
+        "poselectr/evaluate.py",
+        "e = e_adds if o.symmetric else e_add",
+        "e = e_add",
+        ["tests/poselectr/test_evaluate.py"],
+        "symmetric objects are scored with ADD instead of ADD-S",
+    ),
+    Mutant(
+        "calib-reader-zeros",
+        "export/quantize.py",
+        "return {INPUT_IMAGE: self.images[sl].astype(np.float32),",
+        "return {INPUT_IMAGE: np.zeros_like(self.images[sl], dtype=np.float32),",
+        ["tests/export/test_export_onnx.py"],
+        "the calibration reader (ArrayReader.get_next) feeds zeros instead of the images",
+    ),
+    Mutant(
+        "parity-drift-self",
+        "export/parity.py",
+        "            metrics.add(b.R_est, b.t_est, a.R_est, a.t_est, points[a.obj_id]) * 1000.0,\n"
+        "            metrics.rotation_error_deg(b.R_est, a.R_est),\n"
+        "            metrics.translation_error(b.t_est, a.t_est) * 1000.0,",
+        "            metrics.add(a.R_est, a.t_est, a.R_est, a.t_est, points[a.obj_id]) * 1000.0,\n"
+        "            metrics.rotation_error_deg(a.R_est, a.R_est),\n"
+        "            metrics.translation_error(a.t_est, a.t_est) * 1000.0,",
+        ["tests/export/test_parity.py"],
+        "drift() compares the reference with itself",
+    ),
+    Mutant(
+        "parity-gate-always-passes",
+        "export/parity.py",
+        'ok = -e["accuracy_change"] <= gates.max_add_drop',
+        "ok = True",
+        ["tests/export/test_parity.py"],
+        "the accuracy-drop gate of run_parity always passes",
+    ),
+    Mutant(
+        "accuracy-aware-ranking-reversed",
+        "export/accuracy_aware.py",
+        "return sorted(worst.items(), key=lambda x: x[1])",
+        "return sorted(worst.items(), key=lambda x: x[1], reverse=True)",
+        ["tests/export/test_accuracy_aware.py"],
+        "nodes ranked best first, so the least damaged nodes fall back to float first",
+    ),
+    Mutant(
+        "calib-set-ignores-boxes",
+        "calibration/calib_set.py",
+        "box = None if det[1] is None else [det[1]]",
+        "box = None",
+        ["tests/calibration/test_calib_set.py"],
+        "calibration crops ignore the detection boxes and crop the whole frame",
+    ),
+    Mutant(
+        "undistort-full-size-k",
+        "runtime/preprocess.py",
+        "maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)",
+        "maps = cv2.initUndistortRectifyMap(self.intrinsics.K, cam.dist, None, self.intrinsics.K,"
+        " (w, h), cv2.CV_16SC2)",
+        ["tests/runtime/test_runtime_preprocess.py"],
+        "remap tables built from the full-resolution K instead of the intrinsics scaled to the frame",
+    ),
+    Mutant(
+        "sparsemax-steps-maximum",
+        "poselectr/layers/sparsemax.py",
+        "        if bool(((tau - exact).abs() <= tol).all()):\n"
+        "            return step",
+        "        if bool(((tau - exact).abs() <= tol).all()):\n"
+        "            return max_steps or n",
+        ["tests/poselectr/layers/test_sparsemax.py"],
+        "fixed_point_steps returns the maximum step count instead of the fewest that are exact",
+    ),
+    Mutant(
+        "train-no-ddp-wrap",
+        "poselectr/train.py",
+        "ddp_model = torch.nn.parallel.DistributedDataParallel(model)",
+        "ddp_model = model",
+        ["tests/poselectr/test_train.py::test_torchrun_two_cpu_processes"],
+        "no DDP wrap under torchrun: gradients are never averaged, the ranks drift apart",
+    ),
+    Mutant(
+        "epoch-order-no-sharding",
+        "poselectr/train.py",
+        "return perm[self.rank * per_rank:(self.rank + 1) * per_rank]",
+        "return perm[:per_rank]",
+        ["tests/poselectr/test_train.py::test_torchrun_two_cpu_processes",
+         "tests/poselectr/test_train.py::test_epoch_order_shards_disjoint_halves_and_resumes_mid_epoch"],
+        "EpochOrder.order does not shard: every rank reads rank 0's shard",
+    ),
+    Mutant(
+        "bench-paired-ratio-inverted",
+        "poselectr/commands/bench.py",
+        'a["round_medians"][i] / b["round_medians"][i]',
+        'b["round_medians"][i] / a["round_medians"][i]',
+        ["tests/benchmarks/test_bench.py"],
+        "paired_ratio computes b / a instead of a / b",
+    ),
+    Mutant(
+        "bench-target-met-flipped",
+        "poselectr/commands/bench.py",
+        'met = None if value is None else bool(value <= target if better == "<=" else value >= target)',
+        'met = None if value is None else not (value <= target if better == "<=" else value >= target)',
+        ["tests/benchmarks/test_bench.py"],
+        "a bench target's `met` flag says the opposite of its value and goal",
+    ),
+    Mutant(
+        "bop-csv-r-transposed",
+        "poselectr/metrics.py",
+        'R = " ".join(f"{v:.6f}" for v in np.reshape(r["R"], 9))',
+        'R = " ".join(f"{v:.6f}" for v in np.reshape(np.transpose(r["R"]), 9))',
+        ["tests/poselectr/test_metrics.py"],
+        "the BOP csv writer writes R transposed (column-major)",
+    ),
+    Mutant(
+        "cli-rerun-no-poses",
+        "runtime/cli.py",
+        "frame.index, pipeline.last_image, pipeline.last_K, valid, meta.objects,",
+        "frame.index, pipeline.last_image, pipeline.last_K, [], meta.objects,",
+        ["tests/runtime/test_runtime_cli.py::test_rerun_recording"],
+        "the Rerun logger is handed no poses",
+    ),
+    Mutant(
+        "pose-loss-no-translation",
+        "poselectr/losses.py",
+        "    trans = (pred[:, 9:] - target[:, 9:]).pow(2).sum(dim=1).mean()\n"
+        "    loss = eta_rotation * rot + eta_translation * trans",
+        "    trans = (pred[:, 9:] - target[:, 9:]).pow(2).sum(dim=1).mean()\n"
+        "    loss = eta_rotation * rot",
+        ["tests/poselectr/test_losses.py"],
+        "pose_loss (the paper's loss) drops its translation term",
+    ),
+    Mutant(
+        "train-never-stops-early",
+        "poselectr/train.py",
+        "if tc.early_stop_patience and stale >= tc.early_stop_patience:",
+        "if False:",
+        ["tests/poselectr/test_train.py::test_early_stopping_and_lr_decay"],
+        "early stopping never stops (the patience check is disabled)",
+    ),
+    Mutant(
+        "train-no-lr-decay",
+        "poselectr/train.py",
+        "        sched.step()\n"
+        "        train_time = time.perf_counter() - t_epoch",
+        "        train_time = time.perf_counter() - t_epoch",
+        ["tests/poselectr/test_train.py::test_early_stopping_and_lr_decay"],
+        "the learning rate never decays (sched.step() is not called)",
+    ),
+    Mutant(
+        "quantize-methods-fall-back-to-minmax",
+        "export/quantize.py",
+        "        quantize_static(str(pre), str(q), ArrayReader(images, obj_index),",
+        "        calib, cache = CalibrationMethod.MinMax, None\n"
+        "        quantize_static(str(pre), str(q), ArrayReader(images, obj_index),",
+        ["tests/export/test_export_onnx.py::test_percentile_and_entropy_clip_the_tails_minmax_keeps"],
+        "percentile and entropy calibration silently quantize with MinMax ranges "
+        "(the result still names the method asked for)",
+    ),
+    Mutant(
+        "so3-backward-differences",
+        "poselectr/geometry.py",
+        "denom = (s.unsqueeze(-1) + s.unsqueeze(-2)).clamp_min(1e-6)",
+        "denom = (s.unsqueeze(-1) - s.unsqueeze(-2)).clamp_min(1e-6)",
+        ["tests/poselectr/test_geometry.py"],
+        "_SpecialOrthogonalize.backward divides by differences instead of sums of singular values",
+    ),
+    Mutant(
+        "pm-loss-ignores-projection",
+        "poselectr/losses.py",
+        "R_hat = project_to_so3(raw) if self.project_rotation else raw",
+        "R_hat = raw",
+        ["tests/poselectr/test_losses.py"],
+        "PointMatchingLoss ignores project_rotation: points always match under the raw output",
+    ),
+    Mutant(
+        "tracking-no-velocity",
+        "runtime/tracking.py",
+        "            nxt = measured + (measured - tr.measured) if cfg.velocity and tr.measured is not None \\\n"
+        "                else measured",
+        "            nxt = measured",
+        ["tests/runtime/test_tracking.py"],
+        "the tracker makes no constant-velocity prediction (the next box is the last pose's)",
+    ),
+    Mutant(
+        "tracking-no-jump-check",
+        "runtime/tracking.py",
+        "if tr.t is not None and np.linalg.norm(t - tr.t) > cfg.max_jump * obj.diameter:",
+        "if False:",
+        ["tests/runtime/test_tracking.py"],
+        "the tracker never rejects a pose that jumps",
+    ),
+    Mutant(
+        "tracking-no-patience",
+        "runtime/tracking.py",
+        "if tr.misses > self.config.patience or tr.measured is None:",
+        "if True:",
+        ["tests/runtime/test_tracking.py"],
+        "patience ignored: one bad pose drops the track at once instead of coasting",
+    ),
+    Mutant(
+        "rank-check-never-raises",
+        "poselectr/train.py",
+        "if not (same and disjoint):",
+        "if False:",
+        ["tests/poselectr/test_train.py::test_rank_check_catches_unsynced_weights_and_shared_shards"],
+        "_check_ranks never raises, whatever the ranks hold",
+    ),
+    Mutant(
+        "drift-evaluator-self",
+        "export/cli.py",
+        'return -drift(cache["ref"], records(path), cache["points"])',
+        'return -drift(cache["ref"], records(reference), cache["points"])',
+        ["tests/export/test_accuracy_aware.py::test_drift_budget_scores_pose_drift_against_fp32"],
+        "onnx_drift_evaluator compares the reference with itself (its records evaluated twice)",
+    ),
+    Mutant(
+        "train-init-ignored",
+        "poselectr/train.py",
+        "        init_from_checkpoint(model, cfg, tc.init)",
+        "        pass",
+        ["tests/poselectr/test_train.py::test_init_starts_from_a_checkpoint_with_a_fresh_schedule"],
+        "--init is ignored (init_from_checkpoint is never called)",
+    ),
+]
+
+
+def repo_root() -> Path:
+    here = Path(__file__).resolve().parent
+    out = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=here, check=True,
+                         capture_output=True, text=True)
+    return Path(out.stdout.strip())
+
+
+def repo_files(root: Path) -> list[str]:
+    """Tracked files plus untracked files git does not ignore (paths relative to `root`)."""
+    names: set[str] = set()
+    for extra in ([], ["--others", "--exclude-standard"]):
+        out = subprocess.run(["git", "ls-files", "-z", *extra], cwd=root, check=True,
+                             capture_output=True)
+        names.update(n for n in out.stdout.decode("utf-8", "surrogateescape").split("\0") if n)
+    return sorted(names)
+
+
+def copy_repo(root: Path, dest: Path) -> int:
+    """Copy the repository's files into `dest`; returns how many were copied."""
+    count = 0
+    for name in repo_files(root):
+        src = root / name
+        if not src.exists() and not src.is_symlink():
+            continue  # tracked but deleted in the working tree
+        if src.is_dir() and not src.is_symlink():
+            continue  # a submodule: not needed by the tests
+        target = dest / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_symlink():
+            target.symlink_to(os.readlink(src))
+        else:
+            shutil.copy2(src, target)
+        count += 1
+    return count
+
+
+def read_text(path: Path) -> str:
+    with path.open(encoding="utf-8", newline="") as f:
+        return f.read()
+
+
+def write_text(path: Path, text: str) -> None:
+    with path.open("w", encoding="utf-8", newline="") as f:
+        f.write(text)
+
+
+def stale_reason(m: Mutant, tree: Path) -> str | None:
+    """Why `m` no longer fits the code or the tests in `tree`, or None when it does."""
+    path = tree / m.path
+    if not path.is_file():
+        return f"{m.path} does not exist"
+    if m.old == m.new:
+        return "old and new are the same"
+    n = read_text(path).count(m.old)
+    if n != 1:
+        return f"`old` occurs {n} times in {m.path}, not once"
+    if not m.tests:
+        return "no tests named"
+    for test in m.tests:
+        file, _, node = test.partition("::")
+        if not (tree / file).is_file():
+            return f"test file {file} does not exist"
+        func = node.split("::")[-1].split("[")[0]
+        if func and f"def {func}(" not in read_text(tree / file):
+            return f"{file} has no test {func}"
+    return None
+
+
+def pytest_env(tree: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(tree), os.environ.get("PYTHONPATH", "")) if p)
+    # No .pyc files: a restored file must never be shadowed by its mutant's bytecode.
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    return env
+
+
+def check_imports_resolve(tree: Path) -> str | None:
+    """The packages must import from the copy, not from the editable install (None: they do)."""
+    code = ("import importlib.util, sys\n"
+            f"for name in {PACKAGES!r}:\n"
+            "    spec = importlib.util.find_spec(name)\n"
+            "    print(name, spec.origin if spec else None)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tree, env=pytest_env(tree),
+                         capture_output=True, text=True, timeout=120)
+    tree_s = str(tree.resolve())
+    for line in out.stdout.splitlines():
+        name, _, origin = line.partition(" ")
+        if not origin or origin == "None" or not str(Path(origin).resolve()).startswith(tree_s):
+            return f"{name} resolves to {origin}, not to the copy in {tree}"
+    return None if out.returncode == 0 else out.stderr.strip()
+
+
+def run_pytest(tree: Path, tests: list[str], timeout_s: int = TIMEOUT_S) -> tuple[int | None, str]:
+    """pytest's exit status (None: timed out) and its combined output."""
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests]
+    proc = subprocess.Popen(cmd, cwd=tree, env=pytest_env(tree), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=timeout_s)
+        return proc.returncode, out
+    except subprocess.TimeoutExpired:
+        _kill_group(proc)
+        out, _ = proc.communicate()
+        return None, out
+    except BaseException:  # Ctrl-C: pytest runs in its own session and would not see it
+        _kill_group(proc)
+        proc.communicate()
+        raise
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    """Kill pytest and whatever it started (torchrun ranks, dataloader workers)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+def first_failure(output: str) -> str:
+    """The first FAILED/ERROR node of pytest's short summary (-ra), without its message."""
+    for line in output.splitlines():
+        if line.startswith(("FAILED ", "ERROR ")):
+            return line.split(" - ", 1)[0]
+    return ""
+
+
+def tail(output: str, lines: int = 25) -> str:
+    return "\n".join(output.rstrip().splitlines()[-lines:])
+
+
+def run_mutant(m: Mutant, tree: Path) -> Outcome:
+    start = time.perf_counter()
+    reason = stale_reason(m, tree)
+    if reason is not None:
+        return Outcome(m, "stale", 0.0, f"stale mutant: {reason}")
+    path = tree / m.path
+    original = read_text(path)
+    try:
+        write_text(path, original.replace(m.old, m.new, 1))
+        rc, output = run_pytest(tree, m.tests)
+    finally:
+        write_text(path, original)
+    seconds = time.perf_counter() - start
+    if rc == 1:
+        return Outcome(m, "killed", seconds, first_failure(output) or "tests failed")
+    if rc == 0:
+        return Outcome(m, "SURVIVED", seconds, "the tests passed with the bug in")
+    what = f"timed out after {TIMEOUT_S} s" if rc is None else f"pytest exit status {rc}"
+    if rc == 5:
+        what += " (no tests collected)"
+    elif rc == 2:
+        what += " (interrupted: a collection or import error?)"
+    print(tail(output), file=sys.stderr)
+    return Outcome(m, "error", seconds, what)
+
+
+def markdown_table(outcomes: list[Outcome]) -> str:
+    lines = ["| mutant | file | result | s | detail |", "|---|---|---|---:|---|"]
+    for o in outcomes:
+        detail = o.detail.replace("|", "\\|")
+        lines.append(f"| {o.mutant.name} | {o.mutant.path} | {o.status} | {o.seconds:.0f} | {detail} |")
+    return "\n".join(lines)
+
+
+def select(names: str | None) -> list[Mutant]:
+    if not names:
+        return list(MUTANTS)
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    known = {m.name for m in MUTANTS}
+    unknown = [n for n in wanted if n not in known]
+    if unknown:
+        raise SystemExit(f"unknown mutant(s): {', '.join(unknown)} (see --list)")
+    return [m for m in MUTANTS if m.name in wanted]
+
+
+def print_list(mutants: list[Mutant]) -> None:
+    for m in mutants:
+        print(f"{m.name}\n    {m.path}: {m.why}\n    tests: {' '.join(m.tests)}")
+
+
+def baseline(tree: Path, mutants: list[Mutant]) -> bool:
+    """Run every selected mutant's tests on the unmutated copy; True when they pass."""
+    tests = list(dict.fromkeys(t for m in mutants for t in m.tests))
+    print(f"baseline: {len(tests)} test targets, unmutated ...", flush=True)
+    start = time.perf_counter()
+    rc, output = run_pytest(tree, tests, timeout_s=4 * TIMEOUT_S)
+    print(f"baseline: pytest exit status {rc} in {time.perf_counter() - start:.0f} s", flush=True)
+    if rc != 0:
+        print(tail(output), file=sys.stderr)
+    return rc == 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", metavar="NAME,...", help="run just these mutants")
+    parser.add_argument("--list", action="store_true", help="list the mutants and exit")
+    parser.add_argument("--baseline", action="store_true",
+                        help="first run the selected mutants' tests unmutated (they must pass)")
+    args = parser.parse_args(argv)
+    mutants = select(args.only)
+    if args.list:
+        print_list(mutants)
+        return 0
+
+    root = repo_root()
+    with tempfile.TemporaryDirectory(prefix="poselectr-mutations-") as tmp:
+        tree = Path(tmp)
+        n = copy_repo(root, tree)
+        print(f"copied {n} files of {root} to {tree}", flush=True)
+        problem = check_imports_resolve(tree)
+        if problem is not None:
+            print(f"cannot run: {problem}", file=sys.stderr)
+            return 1
+        if args.baseline and not baseline(tree, mutants):
+            print("the tests fail without any mutant; fix them first", file=sys.stderr)
+            return 1
+        outcomes: list[Outcome] = []
+        for m in mutants:
+            o = run_mutant(m, tree)
+            outcomes.append(o)
+            extra = f"  ({o.detail})" if o.detail else ""
+            print(f"{m.name:<38} {o.status:<8} {o.seconds:6.1f} s{extra}", flush=True)
+
+    print()
+    print(markdown_table(outcomes))
+    counts = {s: sum(o.status == s for o in outcomes) for s in ("killed", "SURVIVED", "stale", "error")}
+    print()
+    print(", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {len(outcomes)} mutants")
+    return 0 if counts["killed"] == len(outcomes) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
