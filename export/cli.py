@@ -178,11 +178,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def onnx_drift_evaluator(root: Path, split: str, samples: int, reference: Path):
-    """model path -> minus the mean ADD [mm] between its poses and `reference`'s (fp32) on
-    `samples` crops of a BOP split: 0 for the reference itself, as `onnx_evaluator`'s scale
-    would say "no drop"."""
-    from export.parity import drift
+def _onnx_records(root: Path, split: str, samples: int):
+    """(records, cache): ``records(path)`` runs an ONNX file (ORT) on `samples` crops of a BOP
+    split and returns (its PoseRecords, its metadata); the crops and the model points
+    (``cache["points"]``) are loaded once, by the first call, and shared by every later file."""
     from poselectr.commands.common import eval_dataset, model_points
     from poselectr.evaluate import predict
     from poselectr.train import iterate
@@ -197,7 +196,21 @@ def onnx_drift_evaluator(root: Path, split: str, samples: int, reference: Path):
             ids = [o.obj_id for o in meta.objects]
             cache["ds"] = eval_dataset(root, split, ids, meta.input_size, meta.translation, samples)
             cache["points"] = model_points(cache["ds"].reader, ids)
-        return predict(sess.infer, iterate(cache["ds"]), meta.translation, meta.rotation)
+        return predict(sess.infer, iterate(cache["ds"]), meta.translation, meta.rotation), meta
+
+    return records, cache
+
+
+def onnx_drift_evaluator(root: Path, split: str, samples: int, reference: Path):
+    """model path -> minus the mean ADD [mm] between its poses and `reference`'s (fp32) on
+    `samples` crops of a BOP split: 0 for the reference itself, as `onnx_evaluator`'s scale
+    would say "no drop"."""
+    from export.parity import drift
+
+    run, cache = _onnx_records(root, split, samples)
+
+    def records(path: Path):
+        return run(path)[0]
 
     def evaluate(path: Path) -> float:
         if Path(path) == Path(reference):
@@ -211,21 +224,12 @@ def onnx_drift_evaluator(root: Path, split: str, samples: int, reference: Path):
 
 def onnx_evaluator(root: Path, split: str, samples: int):
     """model path -> ADD(-S) 0.1d accuracy [%] on `samples` crops of a BOP split (ORT)."""
-    from poselectr.commands.common import eval_dataset, model_points
-    from poselectr.evaluate import predict, score
-    from poselectr.train import iterate
-    from runtime.session import PoseSession
+    from poselectr.evaluate import score
 
-    cache: dict = {}
+    run, cache = _onnx_records(root, split, samples)
 
     def evaluate(path: Path) -> float:
-        sess = PoseSession(path, threads=2)
-        meta = sess.metadata
-        if "ds" not in cache:
-            ids = [o.obj_id for o in meta.objects]
-            cache["ds"] = eval_dataset(root, split, ids, meta.input_size, meta.translation, samples)
-            cache["points"] = model_points(cache["ds"].reader, ids)
-        recs = predict(sess.infer, iterate(cache["ds"]), meta.translation, meta.rotation)
+        recs, meta = run(path)
         return score(recs, list(meta.objects), cache["points"])["mean"]["add_or_adds"]
 
     return evaluate
