@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.errors import PoselectrError
-from runtime.geometry import project_points
+from runtime.geometry import focal, project_points
 from runtime.metadata import ObjectInfo
 from runtime.postprocess import Detection, Pose
 
@@ -210,7 +210,7 @@ class PoseTracker:
             if cfg.size == "depth":
                 centre = np.asarray(obj.bbox_min) + 0.5 * np.asarray(obj.bbox_size)
                 cs[:2] = project_points(centre[None], pose.R, t, K)[0]
-                cs[2] = 0.5 * (K[0, 0] + K[1, 1]) * obj.diameter / t[2]
+                cs[2] = focal(K) * obj.diameter / t[2]
             if tr.scale is None:
                 ratio = max(tr.box[2], tr.box[3]) / cs[2]
                 tr.scale = float(np.clip(ratio, *cfg.scale_range))
