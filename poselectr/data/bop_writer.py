@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from poselectr.data.objects import ObjectModel
+from poselectr.data.objects import ObjectModel, object_ids
 
 
 def scene_dir(root: Path, split: str, scene_id: int) -> Path:
@@ -72,7 +72,7 @@ def write_bop_json(path: Path, content: dict[int, Any]) -> None:
 
 
 def write_models(root: Path, models: list[ObjectModel]) -> dict[int, dict[str, Any]]:
-    """models/obj_XXXXXX.ply and models/models_info.json; object ids are 1-based list positions.
+    """models/obj_XXXXXX.ply and models/models_info.json, under `objects.object_ids`.
 
     Returns:
         The models_info content (obj_id -> info, millimetres).
@@ -80,7 +80,7 @@ def write_models(root: Path, models: list[ObjectModel]) -> dict[int, dict[str, A
     mdir = Path(root) / "models"
     mdir.mkdir(parents=True, exist_ok=True)
     info = {}
-    for obj_id, model in enumerate(models, start=1):
+    for obj_id, model in zip(object_ids(models), models):
         write_ply(mdir / f"obj_{obj_id:06d}.ply", model)
         info[obj_id] = model.models_info()
     write_bop_json(mdir / "models_info.json", info)

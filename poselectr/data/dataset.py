@@ -135,6 +135,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         instances = [i for i in instances if i.obj_id in self._index]
         self.skipped = dict(self.reader.last_skipped)
         self.det_boxes: list[Detection | None] = [None] * len(instances)
+        self.unmatched: list[Instance] = []  # instances no detection was found for
         if detections is not None:
             instances, self.det_boxes = self._match_detections(instances, load_detections(detections))
         if not instances:
@@ -158,6 +159,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
             ]
             if not cands:
                 self.skipped["no detection"] = self.skipped.get("no detection", 0) + 1
+                self.unmatched.append(inst)
                 continue
             # Most overlap with this instance wins (several instances of one object each get their
             # own detection); ties go to the higher score, since lists are sorted by score.

@@ -13,6 +13,7 @@ the non-symmetric ones carry patterns that break every rotation symmetry of thei
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -37,6 +38,8 @@ class ObjectModel:
         normals: (V, 3) float32 unit vertex normals.
         symmetries_continuous: BOP-style list of {"axis": (3,), "offset": (3,) [m]}.
         symmetries_discrete: list of (4, 4) transforms, translation part [m].
+        obj_id: the object's BOP id when it came from a BOP models folder; None takes its
+            1-based position in the object list (`object_ids`).
     """
 
     name: str
@@ -46,6 +49,7 @@ class ObjectModel:
     normals: np.ndarray
     symmetries_continuous: list[dict[str, list[float]]] = field(default_factory=list)
     symmetries_discrete: list[np.ndarray] = field(default_factory=list)
+    obj_id: int | None = None
 
     @property
     def symmetric(self) -> bool:
@@ -85,6 +89,20 @@ class ObjectModel:
                 mats.append([round(float(v), 9) for v in m.reshape(-1)])
             info["symmetries_discrete"] = mats
         return info
+
+
+def object_ids(models: list[ObjectModel]) -> list[int]:
+    """The BOP id of each model: its own `obj_id`, else its 1-based position in the list.
+
+    Raises:
+        PoselectrError: two models would share an id.
+    """
+    ids = [m.obj_id if m.obj_id is not None else i for i, m in enumerate(models, start=1)]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise PoselectrError(f"object ids {dup} are used twice; render a BOP models folder alone "
+                             f"(--builtin none) or give the meshes distinct ids")
+    return ids
 
 
 def mesh_diameter(vertices: np.ndarray) -> float:
@@ -457,6 +475,67 @@ def load_user_meshes(folder: Path, unit: str = "mm") -> list[ObjectModel]:
     if not files:
         raise PoselectrError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in {folder}")
     return [load_user_mesh(p, unit, seed=i) for i, p in enumerate(files)]
+
+
+BOP_MODEL_NAME = re.compile(r"^obj_(\d{6})\.ply$")
+
+
+def is_bop_models_folder(folder: Path) -> bool:
+    """A BOP models folder: models_info.json beside obj_XXXXXX.ply files."""
+    folder = Path(folder)
+    return (folder / "models_info.json").is_file() and any(
+        BOP_MODEL_NAME.match(p.name) for p in folder.iterdir())
+
+
+def _bop_symmetries(entry: dict, path: Path, obj_id: int) -> tuple[list[dict], list[np.ndarray]]:
+    """models_info.json symmetries (mm) -> ObjectModel's fields (m)."""
+    try:
+        cont = [{"axis": [float(a) for a in s["axis"]],
+                 "offset": [float(o) / 1000.0 for o in s.get("offset", (0, 0, 0))]}
+                for s in entry.get("symmetries_continuous", [])]
+        disc = []
+        for m in entry.get("symmetries_discrete", []):
+            m = np.asarray(m, dtype=np.float64).reshape(4, 4).copy()
+            m[:3, 3] /= 1000.0
+            disc.append(m)
+    except (KeyError, TypeError, ValueError) as e:
+        raise PoselectrError(f"{path}: object {obj_id} has a malformed symmetry ({e}); BOP gives "
+                             f"continuous ones as axis + offset [mm], discrete ones as 16 numbers") from e
+    return cont, disc
+
+
+def load_bop_models(folder: Path, names: dict[int, str] | None = None) -> list[ObjectModel]:
+    """Every obj_XXXXXX.ply of a BOP models folder, with its BOP id and symmetries.
+
+    The meshes are read in mm (BOP's unit) with their vertex colours; `models_info.json` gives
+    the symmetries (LM-O's eggbox and glue carry discrete ones), so renders of these meshes are
+    labelled as the real dataset is. Objects listed in models_info.json without a mesh, or the
+    reverse, are an error: the two must agree.
+
+    Args:
+        folder: the models folder (e.g. lmo/models).
+        names: obj_id -> name; default "obj_000001" style names.
+    """
+    import json
+
+    folder = Path(folder)
+    info_path = folder / "models_info.json"
+    try:
+        info = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
+    except (OSError, ValueError, AttributeError) as e:
+        raise PoselectrError(f"cannot read {info_path} ({e}); a BOP models folder needs it") from e
+    files = {int(BOP_MODEL_NAME.match(p.name).group(1)): p for p in folder.iterdir() if BOP_MODEL_NAME.match(p.name)}
+    if sorted(files) != sorted(info):
+        raise PoselectrError(f"{folder}: meshes {sorted(files)} and models_info.json ids {sorted(info)} "
+                             f"disagree; every id needs both")
+    models = []
+    for i, obj_id in enumerate(sorted(files)):
+        m = load_user_mesh(files[obj_id], "mm", seed=i)
+        cont, disc = _bop_symmetries(info[obj_id], info_path, obj_id)
+        m.name = (names or {}).get(obj_id, files[obj_id].stem)
+        m.symmetries_continuous, m.symmetries_discrete, m.obj_id = cont, disc, obj_id
+        models.append(m)
+    return models
 
 
 def occluder_shapes() -> list[ObjectModel]:

@@ -8,7 +8,7 @@ training crop, cut by the runtime's own `crop` around the visible box: the pixel
 resampling are those of the test split and of the deployed runtime, only never written to disk.
 Rendering costs per triangle far more than per pixel on llvmpipe, so a window around one object
 costs nearly what the frame costs; one frame for all its objects is the cheap way. Backgrounds
-come from a pool of procedural backgrounds redrawn every epoch (each costs 8 ms once per ~100
+come from a pool (procedural, or photos where the scene distribution asks) redrawn every epoch (each costs 8 ms once per ~100
 frames instead of once per frame), flipped at random.
 
 Items are seeded: item i is object i % k of scene i // k (with `crops_per_object` c: object
@@ -29,7 +29,7 @@ import torch
 from poselectr.data.augment import ColorAugment
 from poselectr.data.dataset import IMAGENET_MEAN, IMAGENET_STD
 from poselectr.data.objects import ObjectModel, builtin_objects, load_user_mesh, occluder_shapes
-from poselectr.data.scenes import SceneParams, random_background, sample_scene
+from poselectr.data.scenes import SceneParams, sample_scene, scene_background, sensor_effects
 from poselectr.data.synth import isolated_inside
 from runtime.errors import PoselectrError
 from runtime.geometry import TRANSLATION_MODES, encode_rotation, encode_translation, square_box
@@ -169,7 +169,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
             self._pool, self._pool_epoch = {}, self.epoch
         if j not in self._pool:
             rng = np.random.default_rng((self.seed, self.epoch, j, 31337))
-            self._pool[j] = random_background(rng, self.width, self.height)
+            self._pool[j] = scene_background(rng, self.width, self.height, self.scene)
         return self._pool[j]
 
     def _render_scene(self, scene: int) -> dict:
@@ -187,6 +187,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
             fx, fy = rng.random(2) < 0.5
             bg = np.ascontiguousarray(bg[::-1 if fy else 1, ::-1 if fx else 1])
             out = r.render(K, spec.placements, bg, spec.light, spec.ids)
+            rgb = sensor_effects(out.rgb, rng) if self.scene.sensor else out.rgb
             boxes = [r.projected_bbox(K, p) for p in spec.placements]
             usable = []
             for k, p in enumerate(spec.objects):
@@ -203,7 +204,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
                 usable.append((k, (float(cols[0]), float(rows[0]), float(cols[-1] - cols[0]),
                                    float(rows[-1] - rows[0]))))
             if usable:
-                return {"rgb": out.rgb, "objects": spec.objects, "usable": usable}
+                return {"rgb": rgb, "objects": spec.objects, "usable": usable}
         raise PoselectrError(f"{MAX_REDRAWS} scenes in a row left every object under "
                              f"{self.min_visib:.0%} visible; lower the occluder rate")
 

@@ -51,6 +51,8 @@ uniform vec3 light_dir;     // unit vector from the surface toward the light, ca
 uniform vec3 light_color;   // diffuse intensity per channel
 uniform vec3 ambient;
 uniform vec3 tint;
+uniform float specular;     // strength of a white Blinn-Phong highlight (0: Lambert only)
+uniform float shininess;
 uniform float inst_id;      // id / 255
 in vec3 v_normal;
 in vec3 v_color;
@@ -62,6 +64,10 @@ void main() {
     vec3 n = faceforward(normalize(v_normal), v_pos, normalize(v_normal));
     float lambert = max(dot(n, light_dir), 0.0);
     vec3 c = v_color * tint * (ambient + light_color * lambert);
+    if (specular > 0.0) {
+        vec3 h = normalize(light_dir - normalize(v_pos));  // half vector; the eye is at the origin
+        c += specular * light_color * pow(max(dot(n, h), 0.0), shininess) * float(lambert > 0.0);
+    }
     out_color = vec4(clamp(c, 0.0, 1.0), 1.0);
     out_id = inst_id;
 }
@@ -105,11 +111,15 @@ class Light:
         direction: (3,) unit vector from the surface toward the light (camera axes).
         color: (3,) diffuse intensity per RGB channel.
         ambient: (3,) ambient intensity per RGB channel.
+        specular: strength of a Blinn-Phong highlight in the light's colour (0: none).
+        shininess: its exponent (larger: smaller, sharper highlights).
     """
 
     direction: tuple[float, float, float] = (0.0, -0.5, -0.866)
     color: tuple[float, float, float] = (0.8, 0.8, 0.8)
     ambient: tuple[float, float, float] = (0.35, 0.35, 0.35)
+    specular: float = 0.0
+    shininess: float = 16.0
 
 
 @dataclass(frozen=True)
@@ -287,6 +297,8 @@ class Renderer:
         self.prog["light_dir"].value = tuple(float(x) for x in light.direction)
         self.prog["light_color"].value = tuple(float(x) for x in light.color)
         self.prog["ambient"].value = tuple(float(x) for x in light.ambient)
+        self.prog["specular"].value = float(light.specular)
+        self.prog["shininess"].value = float(light.shininess)
         for p, inst in zip(placements, ids):
             self._set_pose(self.prog, p)
             self.prog["tint"].value = tuple(float(x) for x in p.tint)

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from poselectr.data.render import OCCLUDER_ID, Light, Placement
+from runtime.errors import PoselectrError
 
 # Each split draws from its own seed stream, so held-out test images never repeat training ones.
 SPLIT_STREAMS = {"train": 0, "test": 1}
@@ -48,12 +49,29 @@ class SceneParams:
         occluder_prob: chance that an annotated object gets an occluder in front of it.
         separation: minimum distance between projected object origins, as a fraction of the sum
             of their projected radii (keeps several objects per image mostly visible).
+        view: "uniform" (rotations uniform on SO(3)) or "upright" (the camera looks at the
+            object from `elevation_range` above its x-y plane, as at objects standing on a
+            table: LINEMOD's and LM-O's models have +z up).
+        elevation_range: (lo, hi) camera elevation above the object's x-y plane [deg] ("upright").
+        roll_range: (lo, hi) in-plane rotation of the camera about its axis [deg] ("upright").
+        tint_jitter: per-object vertex-colour gain drawn from [1 - j, 1 + j] per channel.
+        specular: (lo, hi) strength of a white Blinn-Phong highlight (0 keeps Lambert only).
+        photo_backgrounds: chance that a background is a photograph (scikit-image's bundled
+            photos, cropped, flipped and colour-jittered) instead of a procedural one.
+        sensor: frame-level camera effects: white balance, sensor noise, blur, JPEG artefacts.
     """
 
     depth_range: tuple[float, float] = (0.35, 0.9)
     margin: float = 0.04
     occluder_prob: float = 0.3
     separation: float = 0.7
+    view: str = "uniform"
+    elevation_range: tuple[float, float] = (-14.0, 89.0)
+    roll_range: tuple[float, float] = (-30.0, 30.0)
+    tint_jitter: float = 0.1
+    specular: tuple[float, float] = (0.0, 0.0)
+    photo_backgrounds: float = 0.0
+    sensor: bool = False
 
 
 @dataclass
@@ -79,15 +97,61 @@ class SceneSpec:
         return [k + 1 for k in range(len(self.objects))] + [OCCLUDER_ID] * len(self.occluders)
 
 
-def sample_light(rng: np.random.Generator) -> Light:
-    """A random Lambertian light coming from the camera's side of the scene."""
+def upright_rotation(rng: np.random.Generator, t: np.ndarray, params: SceneParams) -> np.ndarray:
+    """A model-to-camera rotation seen from above the object's x-y plane -> (3, 3).
+
+    The camera sits at an elevation drawn from `params.elevation_range` and any azimuth, looks
+    at the object's origin with the model's +z up in the image, then rolls about its axis by
+    `params.roll_range`. That view is the allocentric one (object on the optical axis); the ray
+    rotation to `t` turns it into the egocentric pose, so the object looks the same wherever it
+    sits in the frame.
+
+    Args:
+        rng: the image's generator.
+        t: (3,) object translation [m] (only its direction is used).
+        params: the scene distribution.
+    """
+    elev = np.radians(rng.uniform(*params.elevation_range))
+    azim = rng.uniform(0.0, 2.0 * np.pi)
+    roll = np.radians(rng.uniform(*params.roll_range))
+    elev = float(np.clip(elev, -np.radians(89.5), np.radians(89.5)))  # look-at is singular at the pole
+    to_cam = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    zc = -to_cam
+    up = np.array([0.0, 0.0, 1.0])
+    yc = -(up - up.dot(zc) * zc)
+    yc /= np.linalg.norm(yc)
+    xc = np.cross(yc, zc)
+    allo = np.stack([xc, yc, zc])  # rows: camera axes in model coordinates
+    c, s = np.cos(roll), np.sin(roll)
+    allo = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ allo
+    return ray_rotation(t) @ allo
+
+
+def ray_rotation(t: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking the optical axis (0, 0, 1) onto the ray through t -> (3, 3)."""
+    d = np.asarray(t, dtype=np.float64) / np.linalg.norm(t)
+    axis = np.cross([0.0, 0.0, 1.0], d)
+    s, c = np.linalg.norm(axis), d[2]
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def sample_light(rng: np.random.Generator, specular: tuple[float, float] = (0.0, 0.0)) -> Light:
+    """A random light coming from the camera's side of the scene (Lambert, plus a highlight
+    of strength drawn from `specular` when its upper end is above 0)."""
     d = rng.normal(size=3)
     d[2] = -abs(d[2]) - 0.3  # toward the camera (negative z), so lit faces are seen
     d /= np.linalg.norm(d)
     tint = rng.uniform(0.85, 1.15, size=3)
     diffuse = rng.uniform(0.45, 1.1) * tint
     ambient = rng.uniform(0.15, 0.5) * rng.uniform(0.9, 1.1, size=3)
-    return Light(tuple(d), tuple(diffuse), tuple(ambient))
+    if specular[1] <= 0:  # no draw at all: datasets made before highlights existed stay identical
+        return Light(tuple(d), tuple(diffuse), tuple(ambient))
+    return Light(tuple(d), tuple(diffuse), tuple(ambient), specular=float(rng.uniform(*specular)),
+                 shininess=float(rng.uniform(8.0, 64.0)))
 
 
 def sample_scene(
@@ -130,7 +194,8 @@ def sample_scene(
                 break
         placed.append((u, v, r))
         t = z * (Kinv @ np.array([u, v, 1.0]))
-        objects.append(Placement(idx, random_rotation(rng), t))
+        R = upright_rotation(rng, t, params) if params.view == "upright" else random_rotation(rng)
+        objects.append(Placement(idx, R, t))
     occluders = []
     if n_occluder_meshes > 0:
         for obj, (u, v, r) in zip(objects, placed):
@@ -154,8 +219,8 @@ def sample_scene(
                     tint=tint,
                 )
             )
-    light = sample_light(rng)
-    tint = tuple(rng.uniform(0.9, 1.1, size=3))
+    light = sample_light(rng, params.specular)
+    tint = tuple(rng.uniform(1.0 - params.tint_jitter, 1.0 + params.tint_jitter, size=3))
     objects = [Placement(o.mesh, o.R, o.t, o.scale, tint) for o in objects]
     return SceneSpec(objects=objects, occluders=occluders, light=light)
 
@@ -240,6 +305,70 @@ def _bg_blobs(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
 
 
 BACKGROUNDS = {"noise": _bg_noise, "gradient": _bg_gradient, "stripes": _bg_stripes, "blobs": _bg_blobs}
+
+
+_PHOTOS: list[np.ndarray] = []
+PHOTO_NAMES = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel", "moon",
+               "coins", "hubble_deep_field", "immunohistochemistry", "retina", "clock", "page", "text")
+
+
+def _photos() -> list[np.ndarray]:
+    """scikit-image's bundled photographs as (h, w, 3) uint8 RGB (loaded once per process)."""
+    if not _PHOTOS:
+        try:
+            import skimage.data
+        except ImportError as e:
+            raise PoselectrError("photo backgrounds need scikit-image: pip install 'poselectr[train]'") from e
+        for name in PHOTO_NAMES:
+            im = np.asarray(getattr(skimage.data, name)())
+            im = np.repeat(im[..., None], 3, axis=2) if im.ndim == 2 else im[..., :3]
+            _PHOTOS.append(np.ascontiguousarray(im.astype(np.uint8)))
+    return _PHOTOS
+
+
+def photo_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A random window of a bundled photo, flipped, rotated by quarter turns and colour-jittered
+    -> (height, width, 3) uint8 RGB."""
+    photos = _photos()
+    im = photos[int(rng.integers(len(photos)))]
+    im = np.rot90(im, int(rng.integers(4)))
+    h, w = im.shape[:2]
+    frac = rng.uniform(0.35, 1.0)
+    ch, cw = max(8, int(h * frac)), max(8, int(w * frac))
+    y0, x0 = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
+    win = im[y0:y0 + ch, x0:x0 + cw]
+    if rng.random() < 0.5:
+        win = win[:, ::-1]
+    out = cv2.resize(np.ascontiguousarray(win), (width, height), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    gain = rng.uniform(0.6, 1.3) * rng.uniform(0.8, 1.2, size=3)
+    return np.clip(out * gain.astype(np.float32), 0, 255).astype(np.uint8)
+
+
+def sensor_effects(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a real camera does to a frame: white balance, noise, blur, JPEG -> (H, W, 3) uint8.
+
+    Args:
+        rgb: (H, W, 3) uint8 RGB rendered frame.
+        rng: the image's generator.
+    """
+    x = rgb.astype(np.float32) * rng.uniform(0.85, 1.15, size=3).astype(np.float32)  # white balance
+    if rng.random() < 0.4:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.2)))
+    if rng.random() < 0.6:
+        x += rng.standard_normal(size=x.shape, dtype=np.float32) * np.float32(rng.uniform(1.0, 6.0))
+    out = np.clip(x, 0, 255).astype(np.uint8)
+    if rng.random() < 0.6:
+        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 96))])
+        if ok:
+            out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return out
+
+
+def scene_background(rng: np.random.Generator, width: int, height: int, params: SceneParams) -> np.ndarray:
+    """A background as `params` asks: a photo with chance `photo_backgrounds`, else procedural."""
+    if params.photo_backgrounds > 0 and rng.random() < params.photo_backgrounds:
+        return photo_background(rng, width, height)
+    return random_background(rng, width, height)
 
 
 def random_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:

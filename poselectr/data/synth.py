@@ -20,8 +20,8 @@ from typing import Any, Iterator
 import numpy as np
 
 from poselectr.data import bop_writer
-from poselectr.data.objects import ObjectModel, occluder_shapes
-from poselectr.data.scenes import SceneParams, image_rng, random_background, sample_scene
+from poselectr.data.objects import ObjectModel, object_ids, occluder_shapes
+from poselectr.data.scenes import SceneParams, image_rng, sample_scene, scene_background, sensor_effects
 from runtime.errors import PoselectrError
 
 
@@ -145,6 +145,7 @@ class _Worker:
         self.cfg = cfg
         self.root = Path(root)
         self.n_objects = len(models)
+        self.obj_ids = object_ids(models)
         self.occluders = occluder_shapes() if cfg.occluders else []
         self.diameters = list(diameters) + [1.0] * len(self.occluders)
         self.renderer = Renderer(models + self.occluders, cfg.width, cfg.height)
@@ -159,8 +160,9 @@ class _Worker:
         spec = sample_scene(
             rng, chosen, self.diameters, self.K, W, H, cfg.scene, len(self.occluders), self.n_objects
         )
-        background = random_background(rng, W, H)
+        background = scene_background(rng, W, H, cfg.scene)
         out = self.renderer.render(self.K, spec.placements, background, spec.light, spec.ids, cfg.with_depth)
+        rgb = sensor_effects(out.rgb, rng) if cfg.scene.sensor else out.rgb
         boxes = [self.renderer.projected_bbox(self.K, p) for p in spec.placements]
         sdir = bop_writer.scene_dir(self.root, split.name, scene_id)
         gts, infos = [], []
@@ -172,10 +174,10 @@ class _Worker:
                 full, offset = visible, (0, 0)
             else:
                 full, offset = self.renderer.full_mask(self.K, p)
-            gts.append(bop_writer.gt_entry(p.R, p.t, p.mesh + 1))
+            gts.append(bop_writer.gt_entry(p.R, p.t, self.obj_ids[p.mesh]))
             infos.append(bop_writer.gt_info_entry(full, offset, visible, W, H))
             bop_writer.write_mask(sdir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", visible, cfg.png_level)
-        bop_writer.write_rgb(sdir / "rgb" / f"{im_id:06d}.{cfg.image_format}", out.rgb, cfg.png_level)
+        bop_writer.write_rgb(sdir / "rgb" / f"{im_id:06d}.{cfg.image_format}", rgb, cfg.png_level)
         if cfg.with_depth:
             bop_writer.write_depth(sdir / "depth" / f"{im_id:06d}.png", out.depth, DEPTH_SCALE, cfg.png_level)
         return gts, infos
@@ -256,11 +258,11 @@ def generate(
     overwrite: bool = False,
     progress: bool = True,
 ) -> SynthReport:
-    """Render the dataset described by `cfg` with `models` as objects 1..N into `root`.
+    """Render the dataset described by `cfg` with `models` as its objects into `root`.
 
     Args:
         root: dataset root folder.
-        models: the objects (object id = position + 1).
+        models: the objects (object id: the model's BOP id, else its position + 1).
         cfg: what to render.
         workers: processes; 1 renders in this process (no spawn cost, used by the tests).
         overwrite: replace an existing dataset in `root`.
@@ -271,6 +273,7 @@ def generate(
     cfg.check()
     if not models:
         raise PoselectrError("no objects to render; use the built-in set or --models DIR")
+    object_ids(models)  # fails before any file is written
     root = Path(root)
     prepare_root(root, cfg, overwrite)
     bop_writer.write_models(root, models)
@@ -364,7 +367,7 @@ def _write_info(root: Path, models: list[ObjectModel], cfg: SynthConfig) -> None
         "config": asdict(cfg),
         "objects": [
             {"obj_id": i, "name": m.name, "symmetric": m.symmetric, "diameter_m": round(m.diameter, 6)}
-            for i, m in enumerate(models, start=1)
+            for i, m in zip(object_ids(models), models)
         ],
     }
     (root / "synth_info.json").write_text(json.dumps(info, indent=2) + "\n")

@@ -51,7 +51,7 @@ def test_crops_are_the_runtime_crops_of_the_rendered_frame():
 
 def test_labels_match_the_image(monkeypatch):
     # Black backgrounds and no occluders: the crop's lit pixels are the object's own silhouette.
-    monkeypatch.setattr(online, "random_background", lambda rng, w, h: np.zeros((h, w, 3), np.uint8))
+    monkeypatch.setattr(online, "scene_background", lambda rng, w, h, params: np.zeros((h, w, 3), np.uint8))
     ds = _dataset(objects_per_image=1, scene=SceneParams(occluder_prob=0.0), occluders=False,
                   scale_jitter=(1.1, 1.4), shift_jitter=0.1)
     for i in range(6):
