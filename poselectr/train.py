@@ -14,7 +14,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -319,15 +319,33 @@ def _check_ranks(model, sampler: EpochOrder, world: int, rank: int) -> None:
                  world, len(order), sampler.n)
 
 
-def init_from_checkpoint(model, cfg: Config, path: str | Path) -> None:
+def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
     """Start `model` from the weights of the checkpoint at `path` (weights only: a new run's
-    optimizer and schedule start fresh). The checkpoint's model config must equal `cfg.model`."""
+    optimizer and schedule start fresh).
+
+    The checkpoint's model config must equal `cfg.model`, except for the number of objects: a
+    model of other objects (the built-ins' edge model for LM-O, say) gives every tensor but the
+    per-object output layer, which keeps its fresh identity-pose initialisation.
+
+    Returns:
+        The names of the tensors left at their initialisation (empty for the same model).
+    """
     ck = load_checkpoint(path)
-    if ck["config_obj"].model != cfg.model:
+    theirs = ck["config_obj"].model
+    if replace(theirs, num_objects=cfg.model.num_objects) != cfg.model:
         raise PoselectrError(f"--init {path}: that checkpoint is a different model "
                              f"({ck['config_obj'].preset}/{ck['config_obj'].variant}); pass the same "
                              "--preset/--variant/--backbone it was trained with")
-    model.load_state_dict(ck["model"])
+    if theirs.num_objects == cfg.model.num_objects:
+        model.load_state_dict(ck["model"])
+        return []
+    own = model.state_dict()
+    taken = {k: v for k, v in ck["model"].items() if k in own and own[k].shape == v.shape}
+    fresh = sorted(k for k in own if k not in taken)
+    model.load_state_dict({**own, **taken})
+    log.info("init: %d of %d tensors from %s (%d objects there, %d here); left fresh: %s",
+             len(taken), len(own), path, theirs.num_objects, cfg.model.num_objects, ", ".join(fresh))
+    return fresh
 
 
 def write_metrics(path: Path, history: list[dict]) -> None:

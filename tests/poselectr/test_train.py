@@ -92,6 +92,27 @@ def test_init_starts_from_a_checkpoint_with_a_fresh_schedule(small_bop, tmp_path
     assert "different model" in capsys.readouterr().err
 
 
+def test_init_from_a_model_of_other_objects_keeps_all_but_the_output_layer(small_bop, tmp_path):
+    from dataclasses import replace
+
+    from poselectr.models import build_model
+    from poselectr.train import init_from_checkpoint
+
+    first = tmp_path / "first"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
+    ck = load_checkpoint(first / "best.pt")
+    cfg = replace(ck["config_obj"], model=replace(ck["config_obj"].model, num_objects=5))
+    model = build_model(cfg.model)
+    fresh_out = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("head.out.")}
+    assert init_from_checkpoint(model, cfg, first / "best.pt") == ["head.out.bias", "head.out.weight"]
+    state = model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in ck["model"].items() if not k.startswith("head.out."))
+    assert all(torch.equal(state[k], v) for k, v in fresh_out.items())  # identity-pose start kept
+    other = replace(cfg, model=replace(cfg.model, input_size=cfg.model.input_size * 2))
+    with pytest.raises(PoselectrError, match="different model"):
+        init_from_checkpoint(build_model(other.model), other, first / "best.pt")
+
+
 def test_torchrun_two_cpu_processes(small_bop, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
