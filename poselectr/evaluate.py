@@ -60,7 +60,7 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
 
 
 def score(records: list[PoseRecord], objects: list[ObjectInfo], points: dict[int, np.ndarray],
-          k: float = 0.1) -> dict:
+          k: float = 0.1, misses: dict[int, int] | None = None) -> dict:
     """ADD(-S) accuracy at k * d per object and mean, plus error statistics.
 
     Args:
@@ -68,39 +68,49 @@ def score(records: list[PoseRecord], objects: list[ObjectInfo], points: dict[int
         objects: the model's objects (diameter [m], symmetric).
         points: obj_id -> (m, 3) model points [m].
         k: threshold as a fraction of the diameter.
+        misses: obj_id -> instances without an estimate (no detection): they count as failures
+            in the accuracies and in `n`, as BOP counts them; error medians are over estimates.
 
     Returns:
         {"per_object": {name: {...}}, "mean": {...}, "errors": {obj_id: [ADD(-S) m]}} with
-        accuracies in percent, rotation errors in degrees, translation errors in mm.
+        accuracies in percent, rotation errors in degrees, translation errors in mm; "errors"
+        holds the estimates' errors only, each object's "missed" the instances without one.
     """
     by_id = {o.obj_id: o for o in objects}
     per: dict[str, dict] = {}
     errors: dict[int, list[float]] = {}
-    for obj_id in sorted({r.obj_id for r in records}):
+    misses = {int(i): int(n) for i, n in (misses or {}).items() if n > 0}
+    unknown = sorted(set(misses) - set(by_id))
+    if unknown:
+        raise ValueError(f"misses for objects {unknown} the model does not know")
+    for obj_id in sorted({r.obj_id for r in records} | set(misses)):
         o = by_id[obj_id]
         rs = [r for r in records if r.obj_id == obj_id]
         pts = points[obj_id]
-        e_add = np.array([metrics.add(r.R_est, r.t_est, r.R_gt, r.t_gt, pts) for r in rs])
-        e_adds = np.array([metrics.add_s(r.R_est, r.t_est, r.R_gt, r.t_gt, pts) for r in rs])
+        missed = np.full(misses.get(obj_id, 0), np.inf)  # no estimate: never within any threshold
+        e_add = np.array([metrics.add(r.R_est, r.t_est, r.R_gt, r.t_gt, pts) for r in rs] + list(missed))
+        e_adds = np.array([metrics.add_s(r.R_est, r.t_est, r.R_gt, r.t_gt, pts) for r in rs] + list(missed))
         e = e_adds if o.symmetric else e_add
-        errors[obj_id] = e.tolist()
-        re = np.array([metrics.rotation_error_deg(r.R_est, r.R_gt) for r in rs])
-        te = np.array([metrics.translation_error(r.t_est, r.t_gt) for r in rs]) * 1000.0
+        errors[obj_id] = e[: len(rs)].tolist()  # the estimates' errors; misses are in "missed"
+        re = np.array([metrics.rotation_error_deg(r.R_est, r.R_gt) for r in rs] or [np.nan])
+        te = np.array([metrics.translation_error(r.t_est, r.t_gt) for r in rs] or [np.nan]) * 1000.0
+        finite = e[np.isfinite(e)]
         per[o.name] = {
-            "obj_id": obj_id, "symmetric": o.symmetric, "n": len(rs),
+            "obj_id": obj_id, "symmetric": o.symmetric, "n": len(e), "missed": len(missed),
             "add_or_adds": 100 * metrics.accuracy(e, o.diameter, k),
             "add": 100 * metrics.accuracy(e_add, o.diameter, k),
             "add_s": 100 * metrics.accuracy(e_adds, o.diameter, k),
             "adds_auc": 100 * metrics.auc(e_adds),
             "rot_err_deg_median": float(np.median(re)),
             "trans_err_mm_median": float(np.median(te)),
-            "add_err_mm_median": float(np.median(e) * 1000.0),
+            "add_err_mm_median": float(np.median(finite) * 1000.0) if len(finite) else float("nan"),
         }
     keys = ["add_or_adds", "add", "add_s", "adds_auc", "rot_err_deg_median", "trans_err_mm_median",
             "add_err_mm_median"]
     mean = {key: float(np.mean([p[key] for p in per.values()])) if per else float("nan")
             for key in keys}
-    mean["n"] = len(records)
+    mean["n"] = len(records) + sum(misses.values())
+    mean["missed"] = sum(misses.values())
     return {"per_object": per, "mean": mean, "errors": errors, "threshold_k": k}
 
 
@@ -132,11 +142,13 @@ def plot_accuracy_curves(summary: dict, objects: list[ObjectInfo], path: str | P
     import matplotlib.pyplot as plt
 
     by_id = {o.obj_id: o for o in objects}
+    missed = {p["obj_id"]: p.get("missed", 0) for p in summary["per_object"].values()}
     ks = np.linspace(0, 0.3, 121)
     fig, ax = plt.subplots(figsize=(6.5, 4.2), dpi=110)
     curves = []
     for obj_id, errs in summary["errors"].items():
         o = by_id[int(obj_id)]
+        errs = list(errs) + [np.inf] * missed.get(int(obj_id), 0)
         acc = [100 * metrics.accuracy(errs, o.diameter, k) for k in ks]
         curves.append(acc)
         ax.plot(ks, acc, lw=1.2, label=o.name + (" (ADD-S)" if o.symmetric else ""))

@@ -15,6 +15,12 @@ def add_data_arguments(p: argparse.ArgumentParser, default_split: str = "test") 
     p.add_argument("--split", default=default_split, help="split folder to evaluate on")
     p.add_argument("--limit", type=int, default=0, help="use at most N crops (0: all)")
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--targets", default=None, metavar="FILE",
+                   help="BOP targets file selecting the instances (e.g. test_targets_bop19.json; a "
+                        "relative name is looked up in --data too); default: every instance >= 10%% visible")
+    p.add_argument("--detections", type=Path, default=None, metavar="FILE",
+                   help="BOP 2D detection file to crop around (default: the visible ground-truth box, as "
+                        "a perfect detector would give); instances without a detection count as misses")
 
 
 def runtime_objects(reader, obj_ids: list[int]) -> tuple[ObjectInfo, ...]:
@@ -40,14 +46,30 @@ def model_points(reader, obj_ids, n: int = 1000) -> dict[int, np.ndarray]:
 
 
 def eval_dataset(root: Path, split: str, obj_ids: list[int], input_size: int, translation: str,
-                 limit: int = 0, seed: int = 0):
-    """Deterministic evaluation crops (GT boxes, no jitter) of a split; a subset when `limit`."""
+                 limit: int = 0, seed: int = 0, targets: str | Path | None = None,
+                 detections: str | Path | None = None):
+    """Deterministic evaluation crops (no jitter) of a split; a subset when `limit`.
+
+    Crops are cut around the visible ground-truth box, or around `detections` (a BOP detection
+    file); with `targets` (a BOP targets file) exactly its instances are used, however little
+    of them is visible, as BOP scores them. Instances the detections miss are in `ds.unmatched`.
+    """
     from poselectr.data.dataset import PoseCropDataset
 
     ds = PoseCropDataset(root, split, input_size=input_size, train=False, translation=translation,
-                         object_list=obj_ids)
+                         object_list=obj_ids, targets=targets, detections=detections,
+                         min_visib=0.0 if targets else 0.1)
     if limit and limit < len(ds):
         keep = np.sort(np.random.default_rng(seed).choice(len(ds), size=limit, replace=False))
         ds.instances = [ds.instances[i] for i in keep]
         ds.det_boxes = [ds.det_boxes[i] for i in keep]
+        ds.unmatched = []  # a subset's misses cannot be told apart: only whole splits count them
     return ds
+
+
+def eval_misses(ds) -> dict[int, int]:
+    """obj_id -> instances of `eval_dataset`'s split with no detection (scored as failures)."""
+    out: dict[int, int] = {}
+    for inst in getattr(ds, "unmatched", []):
+        out[inst.obj_id] = out.get(inst.obj_id, 0) + 1
+    return out

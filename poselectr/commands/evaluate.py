@@ -1,17 +1,24 @@
-"""`poselectr eval`: per-object ADD(-S) 0.1d accuracy table, JSON, markdown, curve PNG, BOP CSV."""
+"""`poselectr eval`: per-object ADD(-S) 0.1d accuracy table, JSON, markdown, curve PNG, BOP CSV.
+
+The model is a PyTorch checkpoint (`--checkpoint`) or a deployed ONNX file (`--model`, fp32 or
+int8, run by the torch-free runtime's session); both are scored by one recipe on any BOP root,
+with BOP's target selection and detections when given.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-HELP = "evaluate a checkpoint on a BOP split: ADD(-S) accuracy per object, errors, AUC"
+HELP = "evaluate a checkpoint or an exported ONNX model on a BOP split: ADD(-S) per object, errors, AUC"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from poselectr.commands.common import add_data_arguments
 
-    p.add_argument("--checkpoint", required=True, type=Path)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", type=Path, help="PyTorch checkpoint (.pt)")
+    which.add_argument("--model", type=Path, help="exported ONNX model (.onnx, fp32 or int8), run by the runtime")
     add_data_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json/.md/.png")
     p.add_argument("--k", type=float, default=0.1, help="threshold as a fraction of the diameter")
@@ -19,21 +26,60 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2)
 
 
-def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0,
-                        batch_size: int = 64, k: float = 0.1):
-    """(summary, records, objects) of a checkpoint on a split (fp32 PyTorch)."""
-    from poselectr.checkpoint import model_from_checkpoint
-    from poselectr.commands.common import eval_dataset, model_points, objects_from_checkpoint
+def evaluate_predictor(predictor, objects, input_size: int, translation: str, rotation: str, data: Path,
+                       split: str, limit: int = 0, batch_size: int = 64, k: float = 0.1,
+                       targets=None, detections=None):
+    """(summary, records) of any predictor (see poselectr.evaluate) on a BOP split.
+
+    Args:
+        predictor: images (B, 3, S, S) + obj_index (B,) -> (B, 12) outputs.
+        objects: the model's objects (runtime.metadata.ObjectInfo, metres), obj_index order.
+        input_size, translation, rotation: the model's crop size [px] and output encodings.
+        data, split, limit, targets, detections: the crops (see commands.common.eval_dataset).
+    """
+    from poselectr.commands.common import eval_dataset, eval_misses, model_points
     from poselectr.evaluate import predict, score
-    from poselectr.train import iterate, torch_predictor
+    from poselectr.train import iterate
+    from runtime.errors import PoselectrError
+
+    ids = [o.obj_id for o in objects]
+    ds = eval_dataset(data, split, ids, input_size, translation, limit, targets=targets,
+                      detections=detections)
+    present = [i for i in ids if i in ds.reader.objects]
+    if not present:
+        raise PoselectrError(f"none of the model's objects {ids} is in {data}/models/models_info.json "
+                             f"(ids {ds.reader.obj_ids}); evaluate on the dataset it was trained for")
+    records = predict(predictor, iterate(ds, batch_size), translation, rotation)
+    summary = score(records, list(objects), model_points(ds.reader, present), k, eval_misses(ds))
+    return summary, records
+
+
+def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0,
+                        batch_size: int = 64, k: float = 0.1, targets=None, detections=None):
+    """(summary, records, objects, title) of a checkpoint on a split (fp32 PyTorch)."""
+    from poselectr.checkpoint import model_from_checkpoint
+    from poselectr.commands.common import objects_from_checkpoint
+    from poselectr.train import torch_predictor
 
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
     objects = objects_from_checkpoint(ckpt)
-    ids = [o.obj_id for o in objects]
-    ds = eval_dataset(data, split, ids, cfg.model.input_size, cfg.model.translation, limit)
-    records = predict(torch_predictor(model), iterate(ds, batch_size), cfg.model.translation,
-                      cfg.model.rotation)
-    return score(records, list(objects), model_points(ds.reader, ids), k), records, objects, cfg
+    m = cfg.model
+    summary, records = evaluate_predictor(torch_predictor(model), objects, m.input_size, m.translation,
+                                          m.rotation, data, split, limit, batch_size, k, targets, detections)
+    return summary, records, objects, f"{cfg.preset}/{cfg.variant}"
+
+
+def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size: int = 64,
+                  k: float = 0.1, targets=None, detections=None, threads: int = 2):
+    """(summary, records, objects, title) of an exported ONNX file, run by runtime.PoseSession."""
+    from runtime.session import PoseSession
+
+    sess = PoseSession(path, threads=threads)
+    meta = sess.metadata
+    summary, records = evaluate_predictor(sess.infer, meta.objects, meta.input_size, meta.translation,
+                                          meta.rotation, data, split, limit, batch_size, k, targets,
+                                          detections)
+    return summary, records, meta.objects, Path(path).name
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,16 +89,25 @@ def run(args: argparse.Namespace) -> int:
     from poselectr.metrics import write_bop_csv
 
     torch.set_num_threads(args.threads)
-    summary, records, objects, cfg = evaluate_checkpoint(args.checkpoint, args.data, args.split,
-                                                         args.limit, args.batch_size, args.k)
-    table = markdown_table(summary, f"{cfg.preset}/{cfg.variant} on {args.data.name}/{args.split}")
+    common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,
+                  detections=args.detections)
+    if args.model is not None:
+        summary, records, objects, title = evaluate_onnx(args.model, args.data, args.split,
+                                                         threads=args.threads, **common)
+    else:
+        summary, records, objects, title = evaluate_checkpoint(args.checkpoint, args.data, args.split, **common)
+    table = markdown_table(summary, f"{title} on {args.data.name}/{args.split}")
     print(table)
+    if summary["mean"].get("missed"):
+        print(f"{summary['mean']['missed']} of {summary['mean']['n']} instances had no detection "
+              f"(counted as failures)")
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         save_summary(summary, args.out / "eval.json")
         (args.out / "eval.md").write_text(table)
         plot_accuracy_curves(summary, list(objects), args.out / "accuracy_vs_threshold.png")
-        print(f"wrote {args.out}/eval.json, eval.md, accuracy_vs_threshold.png")
+        print(f"wrote {args.out}/eval.json (mean.add_or_adds: mean ADD(-S) {args.k}d [%]), eval.md, "
+              f"accuracy_vs_threshold.png")
     if args.bop_csv:
         write_bop_csv(args.bop_csv, ({"scene_id": r.scene_id, "im_id": r.im_id, "obj_id": r.obj_id,
                                       "R": r.R_est, "t": r.t_est} for r in records))

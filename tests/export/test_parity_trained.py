@@ -55,3 +55,22 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     assert b["pytorch"]["mean_accuracy"] >= 35.0, b["pytorch"]["mean_accuracy"]
     # and its int8 file drifts 3.4 mm here (stage 1's 4.8 mm would fail; the goal is 1 mm)
     assert int8["drift"]["all"]["add_mm_mean"] < 4.0, int8["drift"]["all"]
+
+
+@pytest.mark.slow
+def test_eval_of_the_deployed_files_agrees_with_the_checkpoint(heldout, shipped_fp32, tmp_path):
+    """`eval --model X.onnx` (the runtime's session) scores the instances `eval --checkpoint`
+    scores, BOP's target selection included, within the parity gates."""
+    runs = {}
+    for flag, path in (("--checkpoint", ASSETS / "edge.pt"), ("--model", shipped_fp32),
+                       ("--model", ASSETS / "edge.int8.onnx")):
+        out = tmp_path / path.name
+        assert main(["eval", flag, str(path), "--data", str(heldout), "--split", "test",
+                     "--targets", "test_targets_bop19.json", "--out", str(out)]) == 0
+        runs[path.name] = json.loads((out / "eval.json").read_text())
+    pt, fp32, int8 = runs["edge.pt"], runs["edge.onnx"], runs["edge.int8.onnx"]
+    targets = json.loads((heldout / "test_targets_bop19.json").read_text())
+    assert pt["mean"]["n"] == fp32["mean"]["n"] == int8["mean"]["n"] == sum(t["inst_count"] for t in targets)
+    assert fp32["mean"]["add_or_adds"] == pytest.approx(pt["mean"]["add_or_adds"], abs=1e-6)
+    assert int8["mean"]["add_or_adds"] >= pt["mean"]["add_or_adds"] - 1.0
+    assert set(int8["per_object"]) == set(pt["per_object"])

@@ -39,6 +39,18 @@ def test_symmetric_objects_are_scored_with_adds_and_the_others_with_add():
     assert s["per_object"]["can"]["add_or_adds"] == 100.0
 
 
+def test_instances_without_an_estimate_count_as_failures():
+    pts = {1: np.random.default_rng(0).normal(size=(200, 3)) * 0.03, 2: np.zeros((1, 3))}
+    s = score([_rec(1, [0.001, 0, 0])], OBJS, pts, misses={1: 1, 2: 2})
+    box, can = s["per_object"]["box"], s["per_object"]["can"]
+    assert (box["n"], box["missed"], box["add_or_adds"]) == (2, 1, 50.0)
+    assert (can["n"], can["missed"], can["add_or_adds"]) == (2, 2, 0.0)  # no estimate at all
+    assert s["mean"]["n"] == 4 and s["mean"]["missed"] == 3
+    assert len(s["errors"][1]) == 1  # the errors are the estimates' only
+    with pytest.raises(ValueError, match="does not know"):
+        score([], OBJS, pts, misses={7: 1})
+
+
 def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
     flags = ["--batch-size", "4", "--steps-per-epoch", "2", "--epochs", "1", "--workers", "0",
              "--no-progress", "--val-limit", "4"]
@@ -54,3 +66,20 @@ def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
     assert set(summary["per_object"]) == {"block", "can", "ell"}
     assert (ev / "accuracy_vs_threshold.png").stat().st_size > 1000
     assert (ev / "r.csv").read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
+
+    # A detector that never finds the block: its instances count as failures, the others as before.
+    from poselectr.data.bop import BopReader
+
+    reader = BopReader(small_bop)
+    dets = [{"scene_id": i.scene_id, "image_id": i.im_id, "category_id": i.obj_id, "score": 1.0,
+             "bbox": [float(v) for v in i.bbox_visib]}
+            for i in reader.instances("test") if reader.objects[i.obj_id].name != "block"]
+    (ev / "dets.json").write_text(json.dumps(dets))
+    assert main(["eval", "--checkpoint", str(out / "full" / "last.pt"), "--data", str(small_bop),
+                 "--detections", str(ev / "dets.json"), "--out", str(ev / "det")]) == 0
+    with_dets = json.loads((ev / "det" / "eval.json").read_text())
+    block = with_dets["per_object"]["block"]
+    assert block["missed"] == block["n"] == summary["per_object"]["block"]["n"] and block["add_or_adds"] == 0.0
+    for name in ("can", "ell"):
+        assert with_dets["per_object"][name]["add_or_adds"] == summary["per_object"][name]["add_or_adds"]
+    assert "had no detection" in capsys.readouterr().out
