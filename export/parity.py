@@ -22,6 +22,7 @@ from poselectr.evaluate import PoseRecord, Predictor, predict, score
 class Gates:
     max_add_drop: float | None = None  # accuracy points, any exported backend vs PyTorch
     max_drift_mm: float | None = None  # mean ADD drift of the fp32 ONNX backend [mm]
+    drift_int8: bool = False  # the drift gate also binds int8 backends (cross-platform parity)
 
 
 def drift(reference: list[PoseRecord], other: list[PoseRecord],
@@ -77,7 +78,7 @@ def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, obj
             ok = -e["accuracy_change"] <= gates.max_add_drop
             report["gates"][f"{n}: accuracy drop <= {gates.max_add_drop} pts"] = ok
             report["passed"] &= ok
-        if gates.max_drift_mm is not None and "int8" not in n:
+        if gates.max_drift_mm is not None and (gates.drift_int8 or "int8" not in n):
             ok = e["drift"]["all"]["add_mm_mean"] <= gates.max_drift_mm
             report["gates"][f"{n}: mean ADD drift <= {gates.max_drift_mm} mm"] = ok
             report["passed"] &= ok
