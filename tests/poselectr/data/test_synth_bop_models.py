@@ -114,3 +114,32 @@ def test_default_scenes_draw_exactly_what_they_drew_before_the_new_options() -> 
     light = sample_light(rng)
     assert np.allclose(spec.objects[0].R, R)
     assert spec.light == light and light.specular == 0.0
+
+
+def test_bop_ids_survive_train_export_and_the_runtime(tmp_path: Path) -> None:
+    """Renders of a BOP models folder -> checkpoint -> ONNX -> runtime: the ids stay BOP's."""
+    from poselectr.checkpoint import load_checkpoint
+    from poselectr.cli import main
+    from runtime.session import PoseSession
+
+    models = _bop_models(tmp_path / "models")
+    data = tmp_path / "renders"
+    assert main(["synth", "--preset", "tiny", "--out", str(data), "--models", str(models), "--names",
+                 "box,ell", "--train-images", "8", "--test-images", "2", "--images-per-scene", "4",
+                 "--workers", "1", "--no-progress"]) == 0
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(data), "--preset", "edge", "--backbone-weights", "none",
+                 "--epochs", "1", "--batch-size", "4", "--steps-per-epoch", "2", "--workers", "0",
+                 "--threads", "1", "--no-progress", "--val-limit", "4", "--out", str(run)]) == 0
+    ck = load_checkpoint(run / "last.pt")
+    assert [(o["obj_id"], o["name"], o["symmetric"]) for o in ck["objects"]] == [(5, "box", False), (11, "ell", True)]
+    onnx = tmp_path / "m.onnx"
+    assert main(["export", "--checkpoint", str(run / "last.pt"), "--out", str(onnx)]) == 0
+    meta = PoseSession(onnx, threads=1).metadata
+    assert [(o.obj_id, o.name, o.symmetric) for o in meta.objects] == [(5, "box", False), (11, "ell", True)]
+    frames = data / "test" / "000000" / "rgb"
+    out = tmp_path / "poses.jsonl"
+    assert main(["run", "--model", str(onnx), "--source", str(frames), "--intrinsics", str(data / "camera.json"),
+                 "--box", "11,40,30,60,50", "--no-track", "--json-out", str(out), "-q"]) == 0
+    first = json.loads(out.read_text().splitlines()[0])
+    assert [(p["obj_id"], p["name"]) for p in first["poses"]] == [(11, "ell")]
