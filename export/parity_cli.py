@@ -35,10 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"default to 1 point and 1 mm, fp32 ones to {FP32_KERNEL_DRIFT_MM} mm)")
     p.add_argument("--out", type=Path, default=Path("parity"), help="writes OUT.json and OUT.md")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
+                   help="inference engine for the ONNX backends (host parity) (openvino: pip install openvino)")
 
 
 def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: str, limit: int,
-           gates, threads: int = 2, batch_size: int = 64, targets=None, detections=None) -> dict:
+           gates, threads: int = 2, batch_size: int = 64, targets=None, detections=None,
+           backend: str = "onnxruntime") -> dict:
     import torch
 
     from export.parity import run_parity
@@ -46,14 +49,15 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     from poselectr.commands.common import eval_dataset, model_points, objects_from_checkpoint
     from poselectr.train import iterate, torch_predictor
     from runtime.errors import PoselectrError
-    from runtime.session import PoseSession
+    from runtime.session import open_session
 
     torch.set_num_threads(threads)
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
     objects = objects_from_checkpoint(ckpt)
     backends = {"pytorch": torch_predictor(model)}
-    for name, path in [("onnx_fp32", onnx)] + [(f"onnx_int8:{p.name}", p) for p in int8]:
-        sess = PoseSession(path, threads=threads)
+    tag = "" if backend == "onnxruntime" else f"{backend}_"
+    for name, path in [(f"{tag}onnx_fp32", onnx)] + [(f"{tag}onnx_int8:{p.name}", p) for p in int8]:
+        sess = open_session(path, backend, threads=threads)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
         if sess.metadata.rotation != cfg.model.rotation:
@@ -155,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         raise PoselectrError("parity needs --checkpoint and --onnx (or --target aarch64 with ONNX files only)")
     report = parity(args.checkpoint, args.onnx, args.int8, args.data, args.split, args.limit,
                     Gates(args.max_add_drop, args.max_drift_mm), args.threads, args.batch_size,
-                    args.targets, args.detections)
+                    args.targets, args.detections, args.backend)
     print(parity_markdown(report))
     save_report(report, args.out)
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")

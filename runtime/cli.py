@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "(default: on when boxes are given)",
     )
     parser.add_argument("--threads", type=int, default=2, help="inference threads (0: one per core)")
+    parser.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
+                        help="inference engine for the .onnx file (openvino: pip install openvino)")
     parser.add_argument(
         "--providers", default="CPUExecutionProvider",
         help="onnxruntime execution providers, comma-separated, in priority order",
@@ -151,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     from runtime.errors import PoselectrError
     from runtime.intrinsics import CameraIntrinsics, ImageSizeUnknownError
     from runtime.pipeline import STAGES, PosePipeline
-    from runtime.session import PoseSession
+    from runtime.session import open_session
     from runtime.sources import open_source
 
     if not logging.getLogger().handlers:
@@ -163,12 +165,15 @@ def run(args: argparse.Namespace) -> int:
     if args.max_frames is not None and args.max_frames <= 0:
         raise PoselectrError(f"--max-frames must be positive, got {args.max_frames}")
 
-    session = PoseSession(
-        args.model,
-        threads=args.threads,
-        providers=[p.strip() for p in args.providers.split(",") if p.strip()],
-        optimization=args.optimization,
-    )
+    if args.backend == "onnxruntime":
+        session = open_session(
+            args.model,
+            threads=args.threads,
+            providers=[p.strip() for p in args.providers.split(",") if p.strip()],
+            optimization=args.optimization,
+        )
+    else:
+        session = open_session(args.model, args.backend, threads=args.threads)
     session.warmup()  # so the first frame's timings measure the model, not its first run
     meta = session.metadata
     if args.track and not (args.boxes or args.box):

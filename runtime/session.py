@@ -157,25 +157,7 @@ class PoseSession:
         return providers
 
     def _read_metadata(self) -> ModelMetadata:
-        props = self._session.get_modelmeta().custom_metadata_map
-        if METADATA_KEY not in props:
-            found = ", ".join(sorted(props)) or "none"
-            raise MetadataError(
-                f"{self.path} has no '{METADATA_KEY}' metadata (metadata keys found: {found}); "
-                "it was not written by `poselectr export`, so its preprocessing and outputs are "
-                "unknown — export the model with poselectr"
-            )
-        try:
-            meta = ModelMetadata.from_json(props[METADATA_KEY])
-        except MetadataError as e:
-            raise MetadataError(f"{self.path}: {e}") from None
-        problems = _metadata_problems(meta)
-        if problems:
-            raise MetadataError(
-                f"{self.path}: invalid poselectr metadata: {'; '.join(problems)}; re-export the "
-                "model with `poselectr export`"
-            )
-        return meta
+        return parse_metadata(self.path, self._session.get_modelmeta().custom_metadata_map)
 
     def _check_io(self) -> int | None:
         inputs = {i.name: i for i in self._session.get_inputs()}
@@ -294,9 +276,60 @@ class PoseSession:
     def __repr__(self) -> str:
         names = ", ".join(f"{o.obj_id}:{o.name}" for o in self.metadata.objects)
         return (
-            f"PoseSession({self.path.name}, S={self.input_size}, {self.metadata.precision}, "
+            f"{type(self).__name__}({self.path.name}, S={self.input_size}, {self.metadata.precision}, "
             f"translation={self.metadata.translation}, objects=[{names}], providers={self.providers})"
         )
+
+
+def parse_metadata(path: Path, props: dict[str, str]) -> ModelMetadata:
+    """The checked runtime contract from a model file's metadata properties (any backend).
+
+    Raises:
+        MetadataError: no poselectr entry, an unknown schema, or values that would make
+            preprocessing or decoding wrong.
+    """
+    if METADATA_KEY not in props:
+        found = ", ".join(sorted(props)) or "none"
+        raise MetadataError(
+            f"{path} has no '{METADATA_KEY}' metadata (metadata keys found: {found}); "
+            "it was not written by `poselectr export`, so its preprocessing and outputs are "
+            "unknown — export the model with poselectr"
+        )
+    try:
+        meta = ModelMetadata.from_json(props[METADATA_KEY])
+    except MetadataError as e:
+        raise MetadataError(f"{path}: {e}") from None
+    problems = _metadata_problems(meta)
+    if problems:
+        raise MetadataError(
+            f"{path}: invalid poselectr metadata: {'; '.join(problems)}; re-export the "
+            "model with `poselectr export`"
+        )
+    return meta
+
+
+BACKENDS = ("onnxruntime", "openvino")
+
+
+def open_session(path: str | os.PathLike, backend: str = "onnxruntime", *, threads: int = 2,
+                 **options) -> "PoseSession":
+    """A session on `backend` for an exported model; both read the same file and metadata.
+
+    Args:
+        path: the exported .onnx file.
+        backend: "onnxruntime" (the base install) or "openvino" (`pip install openvino`).
+        threads: intra-op threads.
+        options: backend options (onnxruntime: providers, optimization, spinning).
+    """
+    if backend == "onnxruntime":
+        return PoseSession(path, threads=threads, **options)
+    if backend == "openvino":
+        if options:
+            raise ModelLoadError(f"options {sorted(options)} are onnxruntime's; the openvino backend takes threads")
+        from runtime.openvino_session import OpenVinoSession
+
+        return OpenVinoSession(path, threads=threads)
+    raise ModelLoadError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
 
 
 def _metadata_problems(meta: ModelMetadata) -> list[str]:

@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--objects", type=int, default=3, help="objects in the scene")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
+                   help="inference engine for the .onnx files (openvino: pip install openvino)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rrd", type=Path, default=Path("demo.rrd"), help="Rerun recording to save")
     p.add_argument("--spawn", action="store_true", help="spawn the Rerun viewer instead of saving")
@@ -47,12 +49,12 @@ def run(args: argparse.Namespace) -> int:
     from runtime.errors import PoselectrError
     from runtime.pipeline import PosePipeline
     from runtime.postprocess import Pose
-    from runtime.session import PoseSession
+    from runtime.session import open_session
 
     if not args.model.is_file():
         raise PoselectrError(f"model {args.model} not found; pass --model, or export one with "
                              "`poselectr export` (the shipped model lives in poselectr/assets/)")
-    session = PoseSession(args.model, threads=args.threads)
+    session = open_session(args.model, args.backend, threads=args.threads)
     meta = session.metadata
     by_name = {o.name: o for o in builtin_objects()}
     known = [o for o in meta.objects if o.name in by_name][: args.objects]

@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--k", type=float, default=0.1, help="threshold as a fraction of the diameter")
     p.add_argument("--bop-csv", type=Path, help="also write BOP results CSV here")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
+                   help="inference engine for the .onnx files (openvino: pip install openvino)")
 
 
 def evaluate_predictor(predictor, objects, input_size: int, translation: str, rotation: str, data: Path,
@@ -70,16 +72,18 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
 
 
 def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size: int = 64,
-                  k: float = 0.1, targets=None, detections=None, threads: int = 2):
-    """(summary, records, objects, title) of an exported ONNX file, run by runtime.PoseSession."""
-    from runtime.session import PoseSession
+                  k: float = 0.1, targets=None, detections=None, threads: int = 2,
+                  backend: str = "onnxruntime"):
+    """(summary, records, objects, title) of an exported ONNX file, run by the runtime's session
+    on `backend` (onnxruntime or openvino)."""
+    from runtime.session import open_session
 
-    sess = PoseSession(path, threads=threads)
+    sess = open_session(path, backend, threads=threads)
     meta = sess.metadata
     summary, records = evaluate_predictor(sess.infer, meta.objects, meta.input_size, meta.translation,
                                           meta.rotation, data, split, limit, batch_size, k, targets,
                                           detections)
-    return summary, records, meta.objects, Path(path).name
+    return summary, records, meta.objects, f"{Path(path).name} ({backend})"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
                   detections=args.detections)
     if args.model is not None:
         summary, records, objects, title = evaluate_onnx(args.model, args.data, args.split,
-                                                         threads=args.threads, **common)
+                                                         threads=args.threads, backend=args.backend, **common)
     else:
         summary, records, objects, title = evaluate_checkpoint(args.checkpoint, args.data, args.split, **common)
     table = markdown_table(summary, f"{title} on {args.data.name}/{args.split}")

@@ -94,6 +94,11 @@ def test_runtime_runs_without_torch_onnx_trimesh_rerun(tmp_path, helpers):
     assert lines[1]["tracks"][0]["obj_id"] == 1 and lines[1]["poses"][0]["box"] != [380, 180, 80, 70]
 
 
+# The one optional engine: imported inside OpenVinoSession only, which open_session loads lazily,
+# so the base install (numpy, OpenCV, ONNX Runtime) never needs it.
+OPTIONAL_BACKENDS = {"openvino_session.py": ("openvino",)}
+
+
 def _imports(path: Path) -> list[tuple[str, int]]:
     """(top-level module, line) for every absolute import anywhere in a file."""
     found = []
@@ -113,7 +118,7 @@ def test_runtime_imports_only_device_dependencies():
         for module, line in _imports(f):
             if module in sys.stdlib_module_names or module == "__future__":
                 continue
-            if module not in ALLOWED_THIRD_PARTY:
+            if module not in ALLOWED_THIRD_PARTY and module not in OPTIONAL_BACKENDS.get(f.name, ()):
                 bad.append(f"{f.name}:{line} imports {module}")
     assert bad == [], "runtime/ must only use numpy, cv2, onnxruntime and the standard library"
     # viz is reached only through importlib, inside cli.run, for --rerun/--show/--save-video
