@@ -8,12 +8,19 @@ Measured on the trained edge model (800 held-out crops, docs/RESULTS.md): everyt
 0.0 points ADD(-S) and 4.7 mm mean ADD drift; head MLP quantized with the last Gemm float +0.1
 points and 3.5 mm, at 0.27x the fp32 file; the whole head float -0.1 points and 3.3 mm but
 0.38x the file. So the default keeps just that last layer float.
+The self-attention distilling convs (`/stages.N/conv/Conv`, one in the edge model) stay float
+too: OpenVINO's fused int8 kernel for that conv, whose input is the token sequence transposed
+and reshaped back into a grid, gives outputs 0.72 (relative) away from ONNX Runtime's on the
+same int8 file, and all of OpenVINO's extra drift came from it (mean |output - fp32| 0.067 vs ORT's
+0.015 with it quantized; 0.015 for both with it float; found by comparing every dequantized
+activation of the two runtimes). ONNX Runtime's own drift does not change.
 Activations uint8 with int8 weights (u8s8) is the combination that ran fastest on this CPU
 (s8s8 and the QOperator format both ran slower or drifted more: ../shared/DESIGN.md).
 """
 
 from __future__ import annotations
 
+import re
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,6 +42,7 @@ QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # in uint8 (zero pads to the zero point) rather than a float round trip on every stride-2 input.
 OP_TYPES_TO_QUANTIZE = QUANTIZED_OPS + ("Relu", "Clip", "Pad")
 DEFAULT_FLOAT_SCOPES = ("/head/out/",)
+DISTILL_CONV = re.compile(r"^/stages\.\d+/conv/Conv$")
 
 
 @dataclass
@@ -75,8 +83,10 @@ def quantizable_nodes(model_path: str | Path) -> list[str]:
 
 
 def default_float_nodes(model_path: str | Path) -> list[str]:
-    """Nodes kept float by default: the pose head's output layer (see module doc)."""
-    return [n for n in quantizable_nodes(model_path) if any(s in n for s in DEFAULT_FLOAT_SCOPES)]
+    """Nodes kept float by default: the pose head's output layer and the distilling convs (see
+    module doc)."""
+    return [n for n in quantizable_nodes(model_path)
+            if any(s in n for s in DEFAULT_FLOAT_SCOPES) or DISTILL_CONV.match(n)]
 
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarray,

@@ -309,6 +309,30 @@ MUTANTS: list[Mutant] = [
         ["tests/poselectr/test_train.py::test_init_starts_from_a_checkpoint_with_a_fresh_schedule"],
         "--init is ignored (init_from_checkpoint is never called)",
     ),
+    Mutant(
+        "openvino-distill-conv-int8",
+        "export/quantize.py",
+        "if any(s in n for s in DEFAULT_FLOAT_SCOPES) or DISTILL_CONV.match(n)]",
+        "if any(s in n for s in DEFAULT_FLOAT_SCOPES)]",
+        ["tests/runtime/test_openvino_session.py::test_openvino_int8_drifts_no_more_than_onnxruntime_int8"],
+        "the distilling conv is quantized again, and OpenVINO's int8 outputs drift 4.5x ORT's",
+    ),
+    Mutant(
+        "eval-misses-ignored",
+        "poselectr/evaluate.py",
+        "missed = np.full(misses.get(obj_id, 0), np.inf)",
+        "missed = np.full(0, np.inf)",
+        ["tests/poselectr/test_evaluate.py::test_instances_without_an_estimate_count_as_failures"],
+        "instances without a detection are silently dropped instead of counted as failures",
+    ),
+    Mutant(
+        "synth-position-ids",
+        "poselectr/data/synth.py",
+        "gts.append(bop_writer.gt_entry(p.R, p.t, self.obj_ids[p.mesh]))",
+        "gts.append(bop_writer.gt_entry(p.R, p.t, p.mesh + 1))",
+        ["tests/poselectr/data/test_synth_bop_models.py::test_bop_models_keep_their_ids_and_symmetries_through_synth"],
+        "renders of a BOP models folder are labelled 1..N instead of the BOP ids",
+    ),
 ]
 
 
