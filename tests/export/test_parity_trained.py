@@ -74,3 +74,17 @@ def test_eval_of_the_deployed_files_agrees_with_the_checkpoint(heldout, shipped_
     assert fp32["mean"]["add_or_adds"] == pytest.approx(pt["mean"]["add_or_adds"], abs=1e-6)
     assert int8["mean"]["add_or_adds"] >= pt["mean"]["add_or_adds"] - 1.0
     assert set(int8["per_object"]) == set(pt["per_object"])
+
+
+@pytest.mark.slow
+def test_shipped_int8_passes_the_gates_on_openvino(heldout, shipped_fp32, tmp_path):
+    """The same file on the second backend: before the distilling conv was kept float it lost
+    6.1 points there (mean drift 14.9 mm) while passing on ONNX Runtime."""
+    out = tmp_path / "parity_ov"
+    rc = main(["parity", "--backend", "openvino", "--checkpoint", str(ASSETS / "edge.pt"), "--onnx",
+               str(shipped_fp32), "--int8", str(ASSETS / "edge.int8.onnx"), "--data", str(heldout),
+               "--split", "test", "--max-add-drop", "1.0", "--max-drift-mm", "0.01", "--out", str(out)])
+    b = json.loads(out.with_suffix(".json").read_text())["backends"]
+    int8 = b["openvino_onnx_int8:edge.int8.onnx"]
+    assert rc == 0, int8["accuracy_change"]
+    assert int8["drift"]["all"]["add_mm_mean"] < 4.0, int8["drift"]["all"]
