@@ -79,12 +79,18 @@ def test_eval_of_the_deployed_files_agrees_with_the_checkpoint(heldout, shipped_
 @pytest.mark.slow
 def test_shipped_int8_passes_the_gates_on_openvino(heldout, shipped_fp32, tmp_path):
     """The same file on the second backend: before the distilling conv was kept float it lost
-    6.1 points there (mean drift 14.9 mm) while passing on ONNX Runtime."""
+    6.1 points there (mean drift 14.9 mm) while passing on ONNX Runtime. (In a child process:
+    OpenVINO's thread pool loaded into the test process made later tests segfault.)"""
+    import subprocess
+    import sys
+
     out = tmp_path / "parity_ov"
-    rc = main(["parity", "--backend", "openvino", "--checkpoint", str(ASSETS / "edge.pt"), "--onnx",
-               str(shipped_fp32), "--int8", str(ASSETS / "edge.int8.onnx"), "--data", str(heldout),
-               "--split", "test", "--max-add-drop", "1.0", "--max-drift-mm", "0.01", "--out", str(out)])
+    res = subprocess.run([sys.executable, "-m", "poselectr.cli", "parity", "--backend", "openvino",
+                          "--checkpoint", str(ASSETS / "edge.pt"), "--onnx", str(shipped_fp32), "--int8",
+                          str(ASSETS / "edge.int8.onnx"), "--data", str(heldout), "--split", "test",
+                          "--max-add-drop", "1.0", "--max-drift-mm", "0.01", "--out", str(out)],
+                         capture_output=True, text=True, cwd=ASSETS.parents[1])
     b = json.loads(out.with_suffix(".json").read_text())["backends"]
     int8 = b["openvino_onnx_int8:edge.int8.onnx"]
-    assert rc == 0, int8["accuracy_change"]
+    assert res.returncode == 0, (int8["accuracy_change"], res.stderr[-2000:])
     assert int8["drift"]["all"]["add_mm_mean"] < 4.0, int8["drift"]["all"]

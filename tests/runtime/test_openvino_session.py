@@ -1,17 +1,21 @@
-"""The openvino backend: the same file, metadata contract and poses as the onnxruntime one."""
+"""The openvino backend: the same file, metadata contract and poses as the onnxruntime one.
+
+OpenVINO runs in child processes here: its thread pool, once loaded into the test process, made
+later tests in the same process segfault.
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from poselectr.cli import main
 from runtime.errors import PoselectrError
 from runtime.session import open_session
 
+REPO = Path(__file__).resolve().parents[2]
 ASSETS = Path(__file__).resolve().parents[2] / "poselectr" / "assets"
 
 
@@ -31,50 +35,81 @@ def exported(tmp_path_factory) -> dict[str, Path]:
     return {"fp32": fp32, "int8": root / "edge.int8.onnx", "data": data}
 
 
-def _crops(data: Path, session):
-    from poselectr.commands.common import eval_dataset
-    from poselectr.train import iterate
+def _child(code: str, **paths: Path) -> dict:
+    """Run `code` (which prints one JSON line) in a child interpreter with `paths` bound."""
+    import subprocess
+    import sys
 
+    prelude = "import json, numpy as np\nfrom pathlib import Path\n" + "".join(
+        f"{k} = Path({str(v)!r})\n" for k, v in paths.items())
+    res = subprocess.run([sys.executable, "-c", prelude + CROPS + code], capture_output=True, text=True,
+                         cwd=REPO, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+CROPS = """
+from poselectr.commands.common import eval_dataset
+from poselectr.train import iterate
+from runtime.session import open_session
+
+def crops(data, session):
     m = session.metadata
     ds = eval_dataset(data, "test", [o.obj_id for o in m.objects], m.input_size, m.translation)
     (batch,) = list(iterate(ds, 64))
     return batch["image"], batch["obj_index"]
+"""
 
 
 def test_openvino_reads_the_same_contract_and_gives_the_fp32_outputs(exported):
-    ort_s = open_session(exported["fp32"])
-    ov_s = open_session(exported["fp32"], "openvino", threads=1)
-    assert ov_s.metadata == ort_s.metadata and ov_s.providers == ["openvino:CPU"]
-    images, idx = _crops(exported["data"], ort_s)
-    assert np.abs(ov_s.infer(images, idx) - ort_s.infer(images, idx)).max() < 1e-4
-    assert ov_s.infer(images[:0], idx[:0]).shape == (0, 12)
-    with pytest.raises(PoselectrError, match="obj_index values must lie"):
-        ov_s.infer(images[:1], np.array([99]))
+    r = _child("""
+ort_s, ov_s = open_session(fp32), open_session(fp32, "openvino", threads=1)
+images, idx = crops(data, ort_s)
+try:
+    ov_s.infer(images[:1], np.array([99])); refused = ""
+except Exception as e:
+    refused = str(e)
+print(json.dumps({"same_meta": ov_s.metadata == ort_s.metadata, "providers": ov_s.providers,
+                  "max_diff": float(np.abs(ov_s.infer(images, idx) - ort_s.infer(images, idx)).max()),
+                  "empty": list(ov_s.infer(images[:0], idx[:0]).shape), "refused": refused}))
+""", fp32=exported["fp32"], data=exported["data"])
+    assert r["same_meta"] and r["providers"] == ["openvino:CPU"]
+    assert r["max_diff"] < 1e-4 and r["empty"] == [0, 12]
+    assert "obj_index values must lie" in r["refused"]
 
 
 def test_openvino_int8_drifts_no_more_than_onnxruntime_int8(exported):
     """With the distilling conv kept float (the default), OpenVINO's int8 outputs are as close
     to fp32 as ONNX Runtime's; quantizing that conv made them 4.5x further (export/quantize.py)."""
-    ref = open_session(exported["fp32"])
-    images, idx = _crops(exported["data"], ref)
-    fp32 = ref.infer(images, idx)
-    ort_err = np.abs(open_session(exported["int8"]).infer(images, idx) - fp32).mean()
-    ov_err = np.abs(open_session(exported["int8"], "openvino").infer(images, idx) - fp32).mean()
-    print(f"mean |int8 - fp32| output: onnxruntime {ort_err:.4f}, openvino {ov_err:.4f}")
-    assert ov_err < 1.5 * ort_err
+    r = _child("""
+ref = open_session(fp32)
+images, idx = crops(data, ref)
+out = ref.infer(images, idx)
+print(json.dumps({"ort": float(np.abs(open_session(int8).infer(images, idx) - out).mean()),
+                  "ov": float(np.abs(open_session(int8, "openvino").infer(images, idx) - out).mean())}))
+""", fp32=exported["fp32"], int8=exported["int8"], data=exported["data"])
+    print(f"mean |int8 - fp32| output: onnxruntime {r['ort']:.4f}, openvino {r['ov']:.4f}")
+    assert r["ov"] < 1.5 * r["ort"]
 
 
 def test_run_and_eval_take_the_openvino_backend(exported, tmp_path):
+    import subprocess
+    import sys
+
     data = exported["data"]
     out = tmp_path / "poses.jsonl"
-    assert main(["run", "--model", str(exported["int8"]), "--backend", "openvino", "--source",
-                 str(data / "test" / "000000" / "rgb"), "--intrinsics", str(data / "camera.json"),
-                 "--box", "1,100,100,120,120", "--no-track", "--max-frames", "2", "--json-out", str(out), "-q"]) == 0
+    cli = [sys.executable, "-m", "poselectr.cli"]
+    res = subprocess.run([*cli, "run", "--model", str(exported["int8"]), "--backend", "openvino", "--source",
+                          str(data / "test" / "000000" / "rgb"), "--intrinsics", str(data / "camera.json"),
+                          "--box", "1,100,100,120,120", "--no-track", "--max-frames", "2", "--json-out", str(out),
+                          "-q"], capture_output=True, text=True, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-2000:]
     assert [len(json.loads(line)["poses"]) for line in out.read_text().splitlines()] == [1, 1]
     runs = {}
     for backend in ("onnxruntime", "openvino"):
-        assert main(["eval", "--model", str(exported["int8"]), "--backend", backend, "--data", str(data),
-                     "--out", str(tmp_path / backend)]) == 0
+        res = subprocess.run([*cli, "eval", "--model", str(exported["int8"]), "--backend", backend, "--data",
+                              str(data), "--out", str(tmp_path / backend)], capture_output=True, text=True, cwd=REPO)
+        assert res.returncode == 0, res.stderr[-2000:]
         runs[backend] = json.loads((tmp_path / backend / "eval.json").read_text())["mean"]
     assert runs["openvino"]["n"] == runs["onnxruntime"]["n"]
     assert abs(runs["openvino"]["add_or_adds"] - runs["onnxruntime"]["add_or_adds"]) <= 100 / runs["onnxruntime"]["n"] * 2

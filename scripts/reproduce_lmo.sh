@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Reproduce the shipped LM-O model (poselectr/assets/lmo.pt, lmo.onnx, lmo.int8.onnx) and its
+# numbers in docs/RESULTS.md: render validation and held-out test scenes of the 8 LM-O meshes
+# with the lmo scene distribution (LM-O's depths and viewpoints, clutter, photo backgrounds,
+# highlights, camera effects), train the edge preset on crops of those scenes rendered online,
+# starting from the built-in edge model's weights (all but its per-object output layer),
+# evaluate on the held-out test split, export fp32 + int8 and run the parity suite.
+# Training: 19 epochs x 600 steps x 32 crops on 2 CPU cores, ~125 min (--time-budget stops it
+# earlier on a slower machine; the same command plus --resume, or RESUME=1, continues exactly).
+# LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+P=.venv/bin/poselectr
+LMO_MODELS=${LMO_MODELS:-../shared/datasets/lmo/models}
+NAMES=ape,can,cat,driller,duck,eggbox,glue,holepuncher
+# 400 images of validation scenes (the train split: online training never reads it) and 400 of
+# held-out test scenes (their own seed stream, never used for any choice).
+[ -f data/lmo/synth_info.json ] || $P synth --preset lmo --models "$LMO_MODELS" --names $NAMES \
+  --train-images 400 --test-images 400 --images-per-scene 200 --seed 0 --out data/lmo \
+  --contact-sheet docs/lmo_contact_sheet.png
+$P train --data data/lmo --preset edge --online 19200 --epochs 19 --steps-per-epoch 600 \
+  --lr 5e-4 --lr-decay 0.87 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --init poselectr/assets/edge.pt --time-budget 125 --out runs/lmo ${RESUME:+--resume}
+$P eval --checkpoint runs/lmo/best.pt --data data/lmo --split test --targets test_targets_bop19.json \
+  --out runs/lmo/eval
+mkdir -p poselectr/assets
+cp runs/lmo/best.pt poselectr/assets/lmo.pt
+$P export --checkpoint poselectr/assets/lmo.pt --out poselectr/assets/lmo.onnx --dynamic-batch \
+  --int8 --calib data/lmo --calib-split train --calib-samples 256
+$P eval --model poselectr/assets/lmo.int8.onnx --data data/lmo --split test \
+  --targets test_targets_bop19.json --out runs/lmo/eval_int8
+$P parity --checkpoint poselectr/assets/lmo.pt --onnx poselectr/assets/lmo.onnx \
+  --int8 poselectr/assets/lmo.int8.onnx --data data/lmo --split test --limit 800 \
+  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/lmo/parity
