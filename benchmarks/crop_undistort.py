@@ -1,6 +1,6 @@
 """Undistorting the whole frame vs only the crop: the runtime's preprocessing cost per box.
 
-    python benchmarks/crop_undistort.py [--runs 500] [--size 128] [--frame 640x480]
+    python -m benchmarks.crop_undistort [--runs 500] [--size 128] [--frame 640x480]
 
 The runtime (runtime/preprocess.py) undistorts every frame with one `cv2.remap` over all of it,
 then `cv2.warpAffine`s each box to an S x S crop. For one 128x128 crop of a 640x480 frame the
@@ -18,16 +18,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-
-from runtime.geometry import crop_matrix, square_box  # noqa: E402
-from runtime.intrinsics import CameraIntrinsics  # noqa: E402
-from runtime.preprocess import Undistorter, crop  # noqa: E402
+from runtime.geometry import crop_matrix, square_box
+from runtime.intrinsics import CameraIntrinsics
+from runtime.preprocess import Undistorter, crop
 
 
 def crop_maps(K: np.ndarray, dist: np.ndarray, square: np.ndarray, size: int):

@@ -1,6 +1,6 @@
 """Where the time of an exported model goes in ONNX Runtime: per-op-type and per-node kernel time.
 
-    python benchmarks/profile_int8.py MODEL.onnx [--threads 2] [--runs 200] [--batch 1]
+    python -m benchmarks.profile_int8 MODEL.onnx [--threads 2] [--runs 200] [--batch 1]
         [--opt all|extended|basic|disable] [--spinning] [--config KEY=VALUE ...] [--json OUT]
 
 Runs in this one process (onnxruntime + onnx + numpy only), with the runtime's session options
@@ -28,8 +28,6 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 INT8_OPS = {"QLinearConv", "QLinearMatMul", "QGemm", "MatMulInteger", "ConvInteger",
             "QLinearAdd", "QLinearMul", "QLinearAveragePool", "QLinearGlobalAveragePool",
             "QLinearConcat", "QLinearSigmoid", "QLinearLeakyRelu", "QLinearSoftmax",
@@ -37,7 +35,7 @@ INT8_OPS = {"QLinearConv", "QLinearMatMul", "QGemm", "MatMulInteger", "ConvInteg
 QDQ_OPS = {"QuantizeLinear", "DequantizeLinear"}
 
 
-def optimized_graph(path: str, options) -> "onnx.ModelProto":  # noqa: F821
+def optimized_graph(path: str, options) -> onnx.ModelProto:  # noqa: F821
     import onnx
     import onnxruntime as ort
 

@@ -1,6 +1,6 @@
 """int8 quantization and ONNX Runtime session variants, measured against the shipped int8 model.
 
-    python benchmarks/quant_variants.py --fp32 OUT/model.onnx [--out DIR] [--threads 2]
+    python -m benchmarks.quant_variants --fp32 OUT/model.onnx [--out DIR] [--threads 2]
         [--runs 200] [--rounds 10] [--calib DIR] [--only NAME,...] [--no-session]
         [--extra NAME=M.int8.onnx,...] [--data BOP_ROOT]
 
@@ -22,12 +22,7 @@ import argparse
 import json
 import re
 import sys
-import tempfile
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 # ops with QDQ-aware kernels or pass-through handling in ORT, for the "more ops" variant
 MORE_OPS = ["Add", "MaxPool", "Concat", "Transpose", "Reshape", "Squeeze", "Unsqueeze",
@@ -56,32 +51,12 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
                      op_types: tuple[str, ...] | list[str] | None = None,
                      exclude: list[str] | None = None, per_channel: bool = True,
                      extra: dict | None = None, activation: str = "QUInt8") -> Path:
-    """export/quantize.py's recipe (QDQ, MinMax, u8 activations, s8 per-channel weights, pose
-    head float by default) with the given options changed."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
+    """export/quantize.py's recipe (QDQ, MinMax, u8 activations, s8 per-channel weights, its
+    default float nodes) with the given options changed: `quantize_int8` with those options."""
+    from export.quantize import quantize_int8
 
-    from export.onnx_export import set_metadata, write_model_atomic
-    from export.quantize import (OP_TYPES_TO_QUANTIZE, ArrayReader, _with_precision,
-                                 default_float_nodes, read_metadata)
-
-    import onnx
-
-    meta = read_metadata(fp32)
-    exclude = default_float_nodes(fp32) if exclude is None else exclude
-    options = {"ActivationSymmetric": False, "WeightSymmetric": True, **(extra or {})}
-    with tempfile.TemporaryDirectory() as tmp:
-        pre = Path(tmp) / "pre.onnx"
-        quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
-        q = Path(tmp) / "q.onnx"
-        quantize_static(str(pre), str(q), ArrayReader(images, obj_index), quant_format=QuantFormat.QDQ,
-                        op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE), per_channel=per_channel,
-                        activation_type=getattr(QuantType, activation), weight_type=QuantType.QInt8,
-                        nodes_to_exclude=list(exclude), calibrate_method=CalibrationMethod.MinMax,
-                        extra_options=options)
-        proto = onnx.load(str(q))
-    set_metadata(proto, _with_precision(meta, "int8"))
-    write_model_atomic(proto, out)
+    quantize_int8(fp32, out, images, obj_index, exclude=exclude, per_channel=per_channel,
+                  activation_type=activation, op_types=op_types, extra_options=extra)
     return out
 
 
@@ -163,13 +138,13 @@ def add_scorer(a, meta):
     """path -> mean ADD(-S) 0.1d [%] of that ONNX model on --data (the runtime session)."""
     from types import SimpleNamespace
 
-    from poselectr.commands import bench
+    from bench.inputs import evaluation_set
     from poselectr.config import ModelConfig
     from poselectr.evaluate import predict, score
     from runtime.session import PoseSession
 
     cfg = SimpleNamespace(model=ModelConfig(**meta.model_config))
-    batches, points = bench.evaluation_set(a.data, cfg, meta, a.split, a.data_limit or None)
+    batches, points = evaluation_set(a.data, cfg, meta, a.split, a.data_limit or None)
 
     def scorer(path: Path) -> float:
         records = predict(PoseSession(path, threads=a.threads).infer, batches(), meta.translation,
@@ -182,9 +157,11 @@ def add_scorer(a, meta):
 def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
-    import profile_int8
-    from export.quantize import read_metadata
-    from poselectr.commands import bench
+    from bench.inputs import evaluation_set, random_crops
+    from bench.stats import latency_stats, paired_ratio
+    from bench.workers import Worker, interleave
+    from benchmarks import profile_int8
+    from runtime.model_file import read_metadata
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--fp32", required=True, type=Path, help="fp32 model from `poselectr bench`/export")
@@ -211,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     meta = read_metadata(a.fp32)
     if a.calib:
-        from calibration.calib_set import load_calibration_set
+        from export.calib_set import load_calibration_set
 
         cs = load_calibration_set(a.calib, meta.input_size)
         images, idx = np.asarray(cs.images, np.float32), np.asarray(cs.obj_index, np.int64)
@@ -221,14 +198,14 @@ def main(argv: list[str] | None = None) -> int:
         from poselectr.config import ModelConfig
 
         cfg = SimpleNamespace(model=ModelConfig(**meta.model_config))
-        batches, _ = bench.evaluation_set(a.calib_data, cfg, meta, a.calib_split, a.calib_count)
+        batches, _ = evaluation_set(a.calib_data, cfg, meta, a.calib_split, a.calib_count)
         got = list(batches())
         images = np.concatenate([np.asarray(b["image"], np.float32) for b in got])
         idx = np.concatenate([np.asarray(b["obj_index"], np.int64) for b in got])
     else:
-        images = bench.random_crops(meta, 64, seed=1)
+        images = random_crops(meta, 64, seed=1)
         idx = np.arange(len(images), dtype=np.int64) % len(meta.objects)
-    held = bench.random_crops(meta, 64, seed=3)
+    held = random_crops(meta, 64, seed=3)
     held_idx = np.arange(len(held), dtype=np.int64) % len(meta.objects)
     ref = outputs(a.fp32, held, held_idx)
     scorer = add_scorer(a, meta) if a.data else None
@@ -277,32 +254,32 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = r
 
     S = meta.input_size
-    workers = [bench.Worker("ort-fp32", {"setup": "ort", "path": str(a.fp32), "threads": a.threads,
-                                         "batch": 1, "input_size": S}, a.out / "logs")]
+    workers = [Worker("ort-fp32", {"setup": "ort", "path": str(a.fp32), "threads": a.threads,
+                                   "batch": 1, "input_size": S}, a.out / "logs")]
     for name, path in files.items():
-        workers.append(bench.Worker(name, {"setup": "ort", "path": str(path), "threads": a.threads,
-                                           "batch": 1, "input_size": S}, a.out / "logs"))
+        workers.append(Worker(name, {"setup": "ort", "path": str(path), "threads": a.threads,
+                                     "batch": 1, "input_size": S}, a.out / "logs"))
     skipped: list[dict] = []
-    done = {w.name: bench.latency_stats(w.rounds)
-            for w in bench.interleave(workers, a.runs, a.rounds, 20, a.max_seconds, skipped)}
+    done = {w.name: latency_stats(w.rounds)
+            for w in interleave(workers, a.runs, a.rounds, 20, a.max_seconds, skipped)}
     base = done.get("shipped")
     for name, r in results.items():
         if name in done:
             r["p50_ms"] = done[name]["p50"]
-            r["vs_shipped"] = bench.paired_ratio(done[name], base) if base else None
-            r["vs_ort_fp32"] = bench.paired_ratio(done[name], done["ort-fp32"]) if "ort-fp32" in done else None
+            r["vs_shipped"] = paired_ratio(done[name], base) if base else None
+            r["vs_ort_fp32"] = paired_ratio(done[name], done["ort-fp32"]) if "ort-fp32" in done else None
     session: dict[str, dict] = {}
     if not a.no_session and "shipped" in files:
-        workers = [bench.Worker(f"session-{name}", {"setup": "ort", "path": str(files["shipped"]),
-                                                    "threads": a.threads, "batch": 1, "input_size": S,
-                                                    "options": v["options"]}, a.out / "logs")
+        workers = [Worker(f"session-{name}", {"setup": "ort", "path": str(files["shipped"]),
+                                              "threads": a.threads, "batch": 1, "input_size": S,
+                                              "options": v["options"]}, a.out / "logs")
                    for name, v in SESSION_VARIANTS.items()]
-        sdone = {w.name[len("session-"):]: bench.latency_stats(w.rounds)
-                 for w in bench.interleave(workers, a.runs, a.rounds, 20, a.max_seconds, skipped)}
+        sdone = {w.name[len("session-"):]: latency_stats(w.rounds)
+                 for w in interleave(workers, a.runs, a.rounds, 20, a.max_seconds, skipped)}
         sbase = sdone.get("runtime default")
         for name, v in SESSION_VARIANTS.items():
             session[name] = {"doc": v["doc"], **({"p50_ms": sdone[name]["p50"],
-                                                  "vs_default": bench.paired_ratio(sdone[name], sbase)}
+                                                  "vs_default": paired_ratio(sdone[name], sbase)}
                                                  if name in sdone and sbase else {"error": "failed"})}
     report = {"fp32": str(a.fp32), "fp32_add_s": fp32_accuracy, "threads": a.threads, "batch": 1,
               "runs": a.runs,

@@ -1,6 +1,6 @@
 """Rerun's memory alone: `RerunLogger` saving soak-like frames with no pipeline, RSS sampled.
 
-    python benchmarks/rerun_memory.py [--frames 4600] [--fps 25] [--segment-every 0]
+    python -m benchmarks.rerun_memory [--frames 4600] [--fps 25] [--segment-every 0]
 
 Logs what the soak logs per frame (a 640x480 JPEG at most 10/s, 3 objects x 2 tracks of
 Transform3D, Boxes3D, Arrows3D and 2D box strips, the stage latencies and the box-corner ADD) to
@@ -18,16 +18,13 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-
-from runtime.metadata import ObjectInfo  # noqa: E402
-from runtime.postprocess import Pose  # noqa: E402
-from viz.rerun_log import RerunLogger  # noqa: E402
-
-from soak import rss_mb  # noqa: E402
+from benchmarks.soak import rss_mb
+from runtime.metadata import ObjectInfo
+from runtime.postprocess import Pose
+from viz.rerun_log import RerunLogger
 
 K = np.array([[520.0, 0.0, 320.0], [0.0, 520.0, 240.0], [0.0, 0.0, 1.0]])
 OBJECTS = [ObjectInfo(i + 1, f"obj{i + 1}", 0.1, False, (-0.05,) * 3, (0.1,) * 3) for i in range(3)]

@@ -27,16 +27,15 @@ def rotation_table(checkpoint: Path, data: Path, split: str, limit: int) -> str:
     import torch
 
     from poselectr.checkpoint import model_from_checkpoint
-    from poselectr.commands.common import eval_dataset
-    from poselectr.train import iterate
+    from poselectr.evaluate import evaluation_set, objects_from_checkpoint
     from runtime.geometry import encode_rotation, project_to_so3
 
     model, cfg, ck = model_from_checkpoint(checkpoint)
     objects = ck["objects"]
-    ds = eval_dataset(data, split, [o["obj_id"] for o in objects], cfg.model.input_size,
-                      cfg.model.translation, limit=limit)
+    crops = evaluation_set(data, split, objects_from_checkpoint(ck), cfg.model.input_size,
+                           cfg.model.translation, cfg.model.rotation, limit=limit)
     rows: dict[int, list[tuple[np.ndarray, float, float]]] = {}
-    for b in iterate(ds, 64):
+    for b in crops.batches(64):
         with torch.inference_mode():
             out = model(torch.from_numpy(b["image"]), torch.from_numpy(b["obj_index"])).float().numpy()
         M = out[:, :9].reshape(-1, 3, 3).astype(np.float64)
@@ -47,8 +46,9 @@ def rotation_table(checkpoint: Path, data: Path, split: str, limit: int) -> str:
         sv = np.linalg.svd(M, compute_uv=False)
         for i, obj_id in enumerate(b["obj_id"]):
             rows.setdefault(int(obj_id), []).append((sv[i], float(np.linalg.det(M[i])), float(err[i])))
-    lines = [f"{checkpoint} ({len(ds)} crops of {data}/{split}, rotation {cfg.model.rotation})", "",
-             "| object | n | singular values (mean) | det < 0 [%] | rot err median [deg] | < 20 deg [%] | > 150 deg [%] |",
+    lines = [f"{checkpoint} ({len(crops)} crops of {data}/{split}, rotation {cfg.model.rotation})", "",
+             "| object | n | singular values (mean) | det < 0 [%] | rot err median [deg] | < 20 deg [%] "
+             "| > 150 deg [%] |",
              "|---|---:|---|---:|---:|---:|---:|"]
     for o in objects:
         r = rows.get(o["obj_id"], [])

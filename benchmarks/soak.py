@@ -1,6 +1,6 @@
 """Soak test: N frames through the runtime with Rerun recording on, memory sampled all along.
 
-    python benchmarks/soak.py [--frames 10000] [--model M.onnx] [--warmup 500]
+    python -m benchmarks.soak [--frames 10000] [--model M.onnx] [--warmup 500]
         [--max-growth-mb 50] [--max-fps 10] [--jpeg-quality 75] [--rrd FILE.rrd]
         [--sample-every 100] [--threads 2] [--seed 0] [--json OUT.json] [--flush-tick S]
         [--no-rerun]
@@ -30,12 +30,10 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script from anywhere
-    sys.path.insert(0, str(REPO))
+REPO = Path(__file__).resolve().parents[1]  # the repository root, where `-m benchmarks.soak` runs
 
 BUILTIN_NAMES = ("block", "can", "cone")
 
@@ -97,7 +95,7 @@ def builtin_object_infos(names=BUILTIN_NAMES):
     """Runtime ObjectInfo (metres) of built-in synthetic objects, ids 1.. in the given order."""
     import numpy as np
 
-    from poselectr.data.objects import builtin_objects, mesh_diameter
+    from poselectr.synth.objects import builtin_objects, mesh_diameter
     from runtime.metadata import ObjectInfo
 
     out = []
@@ -116,17 +114,15 @@ def export_random_edge_model(path: Path, seed: int = 0) -> Path:
     import torch
 
     from export.onnx_export import export_onnx
+    from poselectr.checkpoint import model_metadata
     from poselectr.config import make_config
     from poselectr.models import build_model
-    from runtime.metadata import ModelMetadata
 
     objects = builtin_object_infos()
     cfg = make_config("edge", num_objects=len(objects))
     torch.manual_seed(seed)
     model = build_model(cfg.model).eval()
-    meta = ModelMetadata(input_size=cfg.model.input_size, objects=objects,
-                         translation=cfg.model.translation, preset="edge", variant="full",
-                         model_config=cfg.to_dict()["model"], version="soak-random-weights")
+    meta = replace(model_metadata(cfg, objects), version="soak-random-weights")
     export_onnx(model, meta, path, dynamic_batch=True)
     return path
 
@@ -134,8 +130,8 @@ def export_random_edge_model(path: Path, seed: int = 0) -> Path:
 def soak(args: argparse.Namespace) -> tuple[Verdict, dict]:
     import numpy as np
 
-    from poselectr.data.objects import BUILTIN, builtin_objects
-    from poselectr.data.synthetic_source import SyntheticSource
+    from poselectr.synth.moving_scene import SyntheticSource
+    from poselectr.synth.objects import BUILTIN, builtin_objects
     from runtime.errors import PoselectrError
     from runtime.pipeline import PosePipeline
     from runtime.postprocess import Pose
@@ -148,8 +144,8 @@ def soak(args: argparse.Namespace) -> tuple[Verdict, dict]:
         else:
             # exported in a child process, so this one holds no torch: its RSS is the runtime's
             model_path = Path(tmp) / "edge-random.onnx"
-            subprocess.run([sys.executable, __file__, "--export-to", str(model_path),
-                            "--seed", str(args.seed)], check=True)
+            subprocess.run([sys.executable, "-m", "benchmarks.soak", "--export-to", str(model_path),
+                            "--seed", str(args.seed)], check=True, cwd=REPO)
         session = PoseSession(model_path, threads=args.threads)
         meta = session.metadata
         known = [o for o in meta.objects if o.name in BUILTIN][:3]
@@ -217,7 +213,8 @@ def soak(args: argparse.Namespace) -> tuple[Verdict, dict]:
         "render_ms": 1e3 * render_s / max(stats.frames, 1),
         "rerun_ms": 1e3 * log_s / max(stats.frames, 1),
         **{f"{s}_ms": stats.mean(s) for s in ("preprocess", "inference", "postprocess")},
-        "rrd_mb": rrd_mb, "no_rerun": args.no_rerun, "flush_tick_s": args.flush_tick, "max_fps": args.max_fps, "jpeg_quality": args.jpeg_quality,
+        "rrd_mb": rrd_mb, "no_rerun": args.no_rerun, "flush_tick_s": args.flush_tick, "max_fps": args.max_fps,
+        "jpeg_quality": args.jpeg_quality,
         "samples": samples,
     }
     return verdict, info

@@ -1,6 +1,6 @@
 """Sparsemax written four ways, exported to ONNX and timed in ONNX Runtime on attention shapes.
 
-    python benchmarks/sparsemax_forms.py [--threads 1,2] [--runs 300]
+    python -m benchmarks.sparsemax_forms [--threads 1,2] [--runs 300]
 
 The int8 profile of the edge model (benchmarks/profile_int8.py) puts sparsemax's TopK (sort
 with k = the row length) at ~15% of the whole model's time, most of it in the first attention
@@ -26,14 +26,11 @@ import argparse
 import io
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from poselectr.layers.sparsemax import sparsemax  # noqa: E402
+from poselectr.layers.sparsemax import sparsemax
 
 
 def pairwise(z: torch.Tensor) -> torch.Tensor:

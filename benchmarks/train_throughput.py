@@ -7,7 +7,7 @@ table gives each one's crops/s and its ratio to today's pipeline measured in thi
 * `png-resnet18`: today's shipped recipe: PNG frames decoded per crop (`PoseCropDataset`), the
   ResNet-18 edge backbone from scratch, bf16 autocast, the paper's loss.
 * `png-lite0`: the same data path with the EfficientNet-Lite0 backbone (stem + 3 blocks frozen,
-  as in the first trial of issue 12), fp32: the "same model" reference.
+  as in the first backbone trial), fp32: the "same model" reference.
 * `online-lite0`: online crops (`OnlineCropDataset`, 2 crops per rendered object), Lite0 with the
   stem + 5 blocks frozen, fp32, the point-matching loss: the shipped training configuration.
 * `online-resnet18`: online crops with the ResNet-18 backbone (bf16).
@@ -38,7 +38,6 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
     import torch
     from torch.utils.data import DataLoader
 
-    from poselectr.commands.common import model_points, runtime_objects
     from poselectr.config import make_config
     from poselectr.data.bop import BopReader
     from poselectr.data.dataset import PoseCropDataset, worker_init_fn
@@ -70,8 +69,8 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
         model.backbone.freeze(c["freeze"])
     model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4, fused=True)
-    objects = runtime_objects(reader, ids)
-    pm = point_matching_loss(model_points(reader, ids), {
+    objects = tuple(reader.objects[i].info() for i in ids)
+    pm = point_matching_loss({i: reader.model_points(i, n=1000) for i in ids}, {
         o: symmetry_transforms(reader.objects[o].symmetries_continuous, reader.objects[o].symmetries_discrete)
         for o in ids}, {o.obj_id: o.diameter for o in objects}, ids, cfg.model.translation)
     model.train()

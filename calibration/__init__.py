@@ -1,4 +1,4 @@
-"""Camera calibration (checkerboard intrinsics, `poselectr calibrate`) and the int8 calibration set.
+"""Camera calibration: checkerboard intrinsics (`checkerboard`) and `poselectr calibrate`.
 
-numpy + opencv only, like the runtime it builds on: `checkerboard`, `cli`, `calib_set`.
+numpy + opencv only, like the runtime it builds on.
 """

@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from export.quantize import (QUANTIZED_OPS, ArrayReader, QuantizeResult, default_float_nodes,
-                             quantize_int8)
+from export.quantize import QUANTIZED_OPS, ArrayReader, QuantizeResult, default_float_nodes, quantize_int8
 
 Evaluator = Callable[[Path], float]  # model path -> ADD(-S) 0.1d accuracy [%]
 
@@ -41,10 +40,12 @@ class AccuracyAwareResult:
 def rank_by_quantization_error(fp32_path: Path, int8_path: Path, images: np.ndarray,
                                obj_index: np.ndarray, samples: int = 16) -> list[tuple[str, float]]:
     """(node name, SQNR dB) for quantized nodes, worst (lowest SQNR) first."""
-    from onnxruntime.quantization.qdq_loss_debug import (collect_activations,
-                                                         compute_activation_error,
-                                                         create_activation_matching,
-                                                         modify_model_output_intermediate_tensors)
+    from onnxruntime.quantization.qdq_loss_debug import (
+        collect_activations,
+        compute_activation_error,
+        create_activation_matching,
+        modify_model_output_intermediate_tensors,
+    )
 
     nodes = onnx.load(str(fp32_path)).graph.node
     producer = {o: n for n in nodes for o in n.output}

@@ -26,8 +26,8 @@ import onnx
 import torch
 
 from runtime.errors import PoselectrError
-from runtime.metadata import (INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE,
-                              ModelMetadata)
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, ModelMetadata
+from runtime.model_file import set_metadata, write_model
 
 SUPPORTED_OPSETS = range(13, 22)
 # Ops that would mean the Laplacian basis is recomputed at run time, or a custom op crept in.
@@ -173,7 +173,7 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
         diff = max(diff, float(np.abs(got - ref).max()))
     if not diff < 1e-3:
         raise RuntimeError(f"exported graph disagrees with PyTorch by {diff:.3g}; not written")
-    write_model_atomic(proto, out_path)
+    write_model(proto, out_path)
     return ExportInfo(
         path=Path(out_path), opset=written, exporter="torch.onnx (TorchScript tracer)",
         nodes_before_simplify=nodes_before, nodes_after_simplify=len(proto.graph.node),
@@ -191,20 +191,6 @@ def check_static_graph(proto: onnx.ModelProto) -> None:
     bad = {n.op_type for n in proto.graph.node} & FORBIDDEN_OPS
     if bad:
         raise RuntimeError(f"exported graph contains {bad}: the graph basis is not a constant")
-
-
-def set_metadata(proto: onnx.ModelProto, metadata: ModelMetadata) -> None:
-    del proto.metadata_props[:]
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, metadata.to_json()
-
-
-def write_model_atomic(proto: onnx.ModelProto, path: str | Path) -> None:
-    """Serialize into a temporary file beside `path`, then rename: never a half-written model."""
-    from poselectr.checkpoint import atomic_write_bytes
-
-    data = proto.SerializeToString()
-    atomic_write_bytes(Path(path), lambda f: f.write(data))
 
 
 def run_onnx_bytes(model_bytes: bytes, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:

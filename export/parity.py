@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from poselectr import metrics
 from poselectr.evaluate import PoseRecord, Predictor, predict, score
+from runtime import metrics
 
 
 @dataclass

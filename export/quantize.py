@@ -15,7 +15,7 @@ same int8 file, and all of OpenVINO's extra drift came from it (mean |output - f
 0.015 with it quantized; 0.015 for both with it float; found by comparing every dequantized
 activation of the two runtimes). ONNX Runtime's own drift does not change.
 Activations uint8 with int8 weights (u8s8) is the combination that ran fastest on this CPU
-(s8s8 and the QOperator format both ran slower or drifted more: ../shared/DESIGN.md).
+(s8s8 and the QOperator format both ran slower or drifted more when the format was chosen).
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ import numpy as np
 import onnx
 
 from runtime.errors import PoselectrError
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, ModelMetadata
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
+from runtime.model_file import read_metadata, set_metadata, write_model
 
 METHODS = ("minmax", "percentile", "entropy")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
@@ -91,7 +92,10 @@ def default_float_nodes(model_path: str | Path) -> list[str]:
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarray,
                   obj_index: np.ndarray, method: str = "minmax",
-                  exclude: Sequence[str] | None = None, percentile: float = 99.999) -> QuantizeResult:
+                  exclude: Sequence[str] | None = None, percentile: float = 99.999, *,
+                  per_channel: bool = True, activation_type: str = "QUInt8",
+                  op_types: Sequence[str] | None = None,
+                  extra_options: dict | None = None) -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
     Args:
@@ -101,12 +105,15 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         obj_index: (N,) int64 object indices of those crops.
         method: "minmax", "percentile" or "entropy".
         exclude: node names kept float; None means `default_float_nodes`.
+        percentile: the kept percentile of `method="percentile"`.
+        per_channel: int8 weights per output channel (default) or per tensor.
+        activation_type: "QUInt8" (default: the fastest here with int8 weights) or "QInt8".
+        op_types: op types to quantize; None means `OP_TYPES_TO_QUANTIZE`.
+        extra_options: onnxruntime `quantize_static` extra options over the defaults
+            (asymmetric activations, symmetric weights), e.g. per-tensor `TensorQuantOverrides`.
     """
-    from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType,
-                                          quantize_static)
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    from export.onnx_export import set_metadata, write_model_atomic
 
     if method not in METHODS:
         raise PoselectrError(f"unknown calibration method {method!r}; use {', '.join(METHODS)}")
@@ -125,6 +132,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
     extra = {"ActivationSymmetric": False, "WeightSymmetric": True}
     if method == "percentile":
         extra["CalibPercentile"] = percentile
+    extra.update(extra_options or {})
+    if activation_type not in ("QUInt8", "QInt8"):
+        raise PoselectrError(f"activation_type must be QUInt8 or QInt8, got {activation_type!r}")
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
@@ -135,14 +145,14 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             _entropy_ranges(pre, Path(tmp), images, obj_index, cache)
         quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
                         quant_format=QuantFormat.QDQ,
-                        op_types_to_quantize=list(OP_TYPES_TO_QUANTIZE),
-                        per_channel=True, activation_type=QuantType.QUInt8,
+                        op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE),
+                        per_channel=per_channel, activation_type=getattr(QuantType, activation_type),
                         weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
                         calibrate_method=calib, extra_options=extra,
                         calibration_cache_path=cache)
         proto = onnx.load(str(q))
     set_metadata(proto, _with_precision(meta, "int8"))
-    write_model_atomic(proto, out_path)
+    write_model(proto, out_path)
     quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")
     return QuantizeResult(Path(out_path), method, exclude, quantized)
 
@@ -155,8 +165,7 @@ def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.nd
     bins into 128 quantized bins) leaves KL nothing to choose: the ranges equal MinMax's. 2048
     bins into 128 is TensorRT's setting.
     """
-    from onnxruntime.quantization.calibrate import (CalibrationMethod, create_calibrator,
-                                                    save_tensors_data)
+    from onnxruntime.quantization.calibrate import CalibrationMethod, create_calibrator, save_tensors_data
 
     calibrator = create_calibrator(
         model, list(OP_TYPES_TO_QUANTIZE), augmented_model_path=str(tmp / "augmented.onnx"),
@@ -165,14 +174,6 @@ def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.nd
                        "num_quantized_bins": num_quantized_bins})
     calibrator.collect_data(ArrayReader(images, obj_index))
     save_tensors_data(calibrator.compute_data(), cache)
-
-
-def read_metadata(path: str | Path) -> ModelMetadata:
-    proto = onnx.load(str(path), load_external_data=False)
-    for p in proto.metadata_props:
-        if p.key == METADATA_KEY:
-            return ModelMetadata.from_json(p.value)
-    raise PoselectrError(f"{path} has no poselectr metadata; export it with `poselectr export`")
 
 
 def _with_precision(meta: ModelMetadata, precision: str) -> ModelMetadata:

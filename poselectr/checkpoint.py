@@ -8,8 +8,6 @@ symmetry, 3D boxes [m]) so evaluation and export need nothing else.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -17,39 +15,10 @@ import torch
 
 from poselectr.config import Config, ConfigError
 from runtime.errors import PoselectrError
+from runtime.metadata import ModelMetadata
+from runtime.model_file import atomic_write_bytes  # noqa: F401  (re-exported: the trainer's writer)
 
 FORMAT = "poselectr-checkpoint-1"
-
-
-def atomic_write_bytes(path: Path, write) -> None:
-    """Call `write(file)` on a temporary file beside `path`, fsync, then rename over `path`.
-
-    A crash at any point leaves either the old file or the new one, never half of one.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            # mkstemp's file is private (0600): give it the mode a plain open() would (the old
-            # file's, else 0666 less the umask), or a service account cannot load the model
-            os.chmod(tmp, _mode_for(path))
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _mode_for(path: Path) -> int:
-    try:
-        return path.stat().st_mode & 0o7777
-    except FileNotFoundError:
-        umask = os.umask(0o022)  # the only way to read it; set back at once
-        os.umask(umask)
-        return 0o666 & ~umask
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
@@ -103,3 +72,16 @@ def model_from_checkpoint(path: str | Path, expect_preset: str | None = None):
             f"(missing {missing[:4]}, unexpected {unexpected[:4]})"
         )
     return model.eval(), cfg, ckpt
+
+
+def model_metadata(cfg: Config, objects, calibration_hash: str = "") -> ModelMetadata:
+    """The runtime contract (`runtime.metadata.ModelMetadata`) of a model of `cfg` trained on
+    `objects` (`runtime.metadata.ObjectInfo`, metres): what `poselectr export` writes into the
+    model file, and what bench and the benchmarks feed their own exports."""
+    from poselectr import __version__
+
+    return ModelMetadata(input_size=cfg.model.input_size, objects=tuple(objects),
+                         translation=cfg.model.translation, rotation=cfg.model.rotation,
+                         preset=cfg.preset, variant=cfg.variant,
+                         model_config=cfg.to_dict()["model"], calibration_hash=calibration_hash,
+                         version=__version__)

@@ -15,16 +15,16 @@ from runtime.errors import PoselectrError
 
 COMMANDS: dict[str, str] = {
     "model-info": "poselectr.commands.model_info",
-    "synth": "poselectr.data.synth_cli",
+    "synth": "poselectr.commands.synth",
     "train": "poselectr.commands.train",
     "eval": "poselectr.commands.evaluate",
     "ablate": "poselectr.commands.ablate",
-    "export": "export.cli",
-    "parity": "export.parity_cli",
-    "run": "runtime.cli",
+    "export": "export.commands.export",
+    "parity": "export.commands.parity",
+    "run": "runtime.commands.run",
     "demo": "poselectr.commands.demo",
-    "calibrate": "calibration.cli",
-    "bench": "poselectr.commands.bench",
+    "calibrate": "calibration.commands.calibrate",
+    "bench": "bench.commands.bench",
 }
 
 

@@ -31,12 +31,11 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from runtime.errors import PoselectrError
+from runtime.geometry import ROTATION_MODES, TRANSLATION_MODES  # the model file's contract: one list
 
 BACKBONES = ("resnet18", "resnet34", "resnet50", "efficientnet_lite0")
 NORMALIZERS = ("sparsemax", "softmax")
 GRAPH_BASES = ("legendre", "chebyshev")
-TRANSLATION_MODES = ("site", "absolute")
-ROTATION_MODES = ("allocentric", "egocentric")
 # Frozen blocks per backbone when TrainConfig.backbone_freeze is -1: Lite0's stem and first 5
 # blocks (stride <= 8, 40 channels): 1.6x the training speed of the whole net, and the pretrained
 # low-level filters kept. ResNets train whole (they have no pretrained weights here).
@@ -182,7 +181,7 @@ class Config:
         return dataclasses.asdict(self)
 
     @staticmethod
-    def from_dict(d: dict[str, Any]) -> "Config":
+    def from_dict(d: dict[str, Any]) -> Config:
         train = dict(d.get("train", {}))
         # checkpoints from before the loss choice existed were trained with the paper's loss
         # ... and those from before `project_rotation` matched points under the raw 3x3 output

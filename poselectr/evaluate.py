@@ -1,20 +1,25 @@
-"""Evaluation: run any predictor over object crops, decode poses, score ADD(-S) per object.
+"""Evaluation, the one recipe: crops of a BOP split, any predictor, ADD(-S) per object.
 
 Backend-agnostic on purpose: a predictor is any `fn(images (B,3,S,S) float32, obj_index (B,)
-int64) -> (B, 12) float32`, so PyTorch, ONNX fp32 and int8 are scored by the same code (the
-parity suite relies on this). Units: metres in, millimetres in the printed tables.
+int64) -> (B, 12) float32`, so PyTorch (`torch_predictor`), ONNX Runtime and OpenVINO sessions
+(`runtime.session.open_session(...).infer`), fp32 or int8, are scored by the same code:
+`evaluation_set(...)` cuts the crops once, `.evaluate(predictor)` scores one model on them, and
+`eval`, `parity`, `export`'s accuracy loop, training's validation and `bench` all use it.
+Units: metres in, millimetres in the printed tables.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from poselectr import metrics
+from runtime import metrics
+from runtime.errors import PoselectrError
 from runtime.geometry import decode_pose
 from runtime.metadata import ObjectInfo
 
@@ -32,6 +37,110 @@ class PoseRecord:
     t_est: np.ndarray
     R_gt: np.ndarray
     t_gt: np.ndarray
+
+
+@dataclass
+class EvaluationSet:
+    """Deterministic crops of a BOP split and what scoring them needs.
+
+    Attributes:
+        dataset: the crops (`poselectr.data.dataset.PoseCropDataset`, no jitter).
+        objects: the model's objects (metres), obj_index order.
+        points: obj_id -> (m, 3) model points [m] of the objects the split holds.
+        misses: obj_id -> instances with no detection (scored as failures; whole splits only).
+        translation, rotation: the model's output encodings.
+    """
+
+    dataset: Any
+    objects: tuple[ObjectInfo, ...]
+    points: dict[int, np.ndarray]
+    misses: dict[int, int]
+    translation: str
+    rotation: str
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def batches(self, batch_size: int = 64, limit: int = 0) -> Iterator[dict]:
+        """Batches of numpy arrays over the crops, in order (the first `limit` when given)."""
+        return iterate(self.dataset, batch_size, limit)
+
+    def predict(self, predictor: Predictor, batch_size: int = 64) -> list[PoseRecord]:
+        """Decoded poses of `predictor` on every crop."""
+        return predict(predictor, self.batches(batch_size), self.translation, self.rotation)
+
+    def score(self, records: list[PoseRecord], k: float = 0.1) -> dict:
+        """`score` of decoded poses against this split (see there for the summary's keys)."""
+        return score(records, list(self.objects), self.points, k, self.misses)
+
+    def evaluate(self, predictor: Predictor, batch_size: int = 64,
+                 k: float = 0.1) -> tuple[dict, list[PoseRecord]]:
+        """(summary, records) of one model on this split."""
+        records = self.predict(predictor, batch_size)
+        return self.score(records, k), records
+
+
+def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], input_size: int,
+                   translation: str, rotation: str = "egocentric", limit: int = 0, seed: int = 0,
+                   targets: str | Path | None = None, detections: str | Path | None = None,
+                   n_points: int = 1000) -> EvaluationSet:
+    """The crops of a split of the BOP root `data` for a model of `objects`.
+
+    Crops are cut around the visible ground-truth box (instances >= 10% visible), or around
+    `detections` (a BOP detection file; instances it misses count as failures); with `targets`
+    (a BOP targets file) exactly its instances are used, however little of them is visible, as
+    BOP scores them. `limit` keeps a fixed random subset (`seed`), whose misses are not counted.
+
+    Raises:
+        PoselectrError: none of the model's objects is in the dataset.
+    """
+    from poselectr.data.dataset import PoseCropDataset
+
+    objects = tuple(objects)
+    ids = [o.obj_id for o in objects]
+    ds = PoseCropDataset(Path(data), split, input_size=input_size, train=False,
+                         translation=translation, object_list=ids, targets=targets,
+                         detections=detections, min_visib=0.0 if targets else 0.1)
+    present = [i for i in ids if i in ds.reader.objects]
+    if not present:
+        raise PoselectrError(f"none of the model's objects {ids} is in {data}/models/models_info.json "
+                             f"(ids {ds.reader.obj_ids}); evaluate on the dataset it was trained for")
+    misses: dict[int, int] = {}
+    if limit and limit < len(ds):
+        keep = np.sort(np.random.default_rng(seed).choice(len(ds), size=limit, replace=False))
+        ds.instances = [ds.instances[i] for i in keep]
+        ds.det_boxes = [ds.det_boxes[i] for i in keep]
+        ds.unmatched = []  # a subset's misses cannot be told apart: only whole splits count them
+    for inst in getattr(ds, "unmatched", []):
+        misses[inst.obj_id] = misses.get(inst.obj_id, 0) + 1
+    points = {i: ds.reader.model_points(i, n=n_points) for i in present}
+    return EvaluationSet(ds, objects, points, misses, translation, rotation)
+
+
+def objects_from_checkpoint(ckpt: dict) -> tuple[ObjectInfo, ...]:
+    """The objects a checkpoint was trained on (metres), obj_index order."""
+    return tuple(ObjectInfo.from_dict(o) for o in ckpt["objects"])
+
+
+def torch_predictor(model) -> Predictor:
+    """A PyTorch model as a predictor (numpy in, numpy out, fp32, inference mode)."""
+    import torch
+
+    model.eval()
+
+    def run(images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return model(torch.from_numpy(images), torch.from_numpy(obj_index)).float().numpy()
+
+    return run
+
+
+def iterate(dataset, batch_size: int = 64, limit: int = 0) -> Iterator[dict]:
+    """Batches of numpy arrays over a dataset of dict items, in order."""
+    n = len(dataset) if not limit else min(limit, len(dataset))
+    for start in range(0, n, batch_size):
+        items = [dataset[i] for i in range(start, min(start + batch_size, n))]
+        yield {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
 
 
 def predict(predictor: Predictor, batches: Iterable[dict], translation: str,

@@ -3,7 +3,12 @@ and a symmetry-aware point-matching loss (`--loss pm`)."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def pose_loss(
@@ -37,7 +42,8 @@ class PointMatchingLoss(torch.nn.Module):
     rotation: mean over model points x of |R_hat x - R S x|_1, minimised over the object's
     symmetry transforms S (a symmetric object's ambiguous target costs nothing); R_hat is the
     nearest rotation of the raw 3x3 output (`project_rotation`, what deployment decodes; else the
-    raw output itself), and R the rotation in the model's encoding (`runtime.geometry.encode_rotation`: allocentric or egocentric). translation:
+    raw output itself), and R the rotation in the model's encoding
+    (`runtime.geometry.encode_rotation`: allocentric or egocentric). translation:
     |t_hat - t*|_1 with t_hat decoded from the codes with K and the crop box and t* the ground
     truth moved by the chosen symmetry's offset. Both are divided by the diameter, so a depth
     error counts exactly as much as the point error ADD would charge for it: under the paper's
@@ -104,7 +110,7 @@ class PointMatchingLoss(torch.nn.Module):
         return loss, parts
 
 
-def point_matching_loss(points: dict[int, "np.ndarray"], symmetries: dict[int, tuple],
+def point_matching_loss(points: dict[int, np.ndarray], symmetries: dict[int, tuple],
                         diameters: dict[int, float], obj_ids: list[int], translation: str,
                         n_points: int = 256, project_rotation: bool = False,
                         eta_orthogonal: float = 0.0) -> PointMatchingLoss:

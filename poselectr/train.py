@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from poselectr.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from poselectr.config import DEFAULT_FREEZE, Config
-from poselectr.evaluate import predict, score
+from poselectr.evaluate import EvaluationSet, torch_predictor
 from poselectr.losses import point_matching_loss, pose_loss
 from poselectr.models import build_model
 from runtime.errors import PoselectrError
@@ -364,29 +364,10 @@ def deployable(snapshot: dict) -> dict:
 
 def validate(model, dataset, objects, points, cfg: Config, batch_size: int = 64) -> dict:
     """Mean validation metrics (fp32, eval mode) over `dataset`."""
-    summary = score(predict(torch_predictor(model), iterate(dataset, batch_size),
-                            cfg.model.translation, cfg.model.rotation), objects, points)
+    val = EvaluationSet(dataset, tuple(objects), points, {}, cfg.model.translation, cfg.model.rotation)
+    summary, _ = val.evaluate(torch_predictor(model), batch_size)
     model.train()
     return summary["mean"]
-
-
-def torch_predictor(model):
-    """The PyTorch model as a backend-agnostic predictor (numpy in, numpy out, fp32)."""
-    model.eval()
-
-    def run(images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return model(torch.from_numpy(images), torch.from_numpy(obj_index)).float().numpy()
-
-    return run
-
-
-def iterate(dataset, batch_size: int = 64, limit: int = 0):
-    """Batches of numpy arrays over an evaluation dataset, in order."""
-    n = len(dataset) if not limit else min(limit, len(dataset))
-    for start in range(0, n, batch_size):
-        items = [dataset[i] for i in range(start, min(start + batch_size, n))]
-        yield {k: np.stack([np.asarray(it[k]) for it in items]) for k in items[0]}
 
 
 def plot_curves(history: list[dict], path: Path) -> None:

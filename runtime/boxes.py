@@ -75,7 +75,7 @@ class BoxSchedule:
         return ids | {d.obj_id for d in self.default or []}
 
     @staticmethod
-    def load(path: str | Path) -> "BoxSchedule":
+    def load(path: str | Path) -> BoxSchedule:
         """Read a boxes JSON file (see the module docstring)."""
         path = Path(path)
         if not path.is_file():
@@ -103,7 +103,7 @@ class BoxSchedule:
         return BoxSchedule(per_frame, default)
 
     @staticmethod
-    def from_args(args: Sequence[str]) -> "BoxSchedule":
+    def from_args(args: Sequence[str]) -> BoxSchedule:
         """Detections for every frame from ``OBJ_ID,x,y,w,h`` strings."""
         return BoxSchedule({}, [parse_box_arg(a) for a in args])
 

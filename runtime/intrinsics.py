@@ -6,7 +6,7 @@ Three file formats are read, and the first two written:
   ``distortion_coefficients``, ``image_width``, ``image_height``), e.g. OpenCV's calibration
   sample and `poselectr calibrate`.
 * ROS ``camera_info`` YAML (``camera_calibration``'s ``ost.yaml``). PyYAML is not a dependency
-  of the device install, so a small parser reads the fixed layout ROS writes.
+  of the device install; OpenCV's own YAML reader (`cv2.FileStorage`) parses it.
 * BOP ``scene_camera.json`` (one entry per image: ``cam_K``) and BOP's dataset-level
   ``camera.json`` (``fx, fy, cx, cy, width, height``). BOP images are already undistorted.
 
@@ -117,7 +117,7 @@ class CameraIntrinsics:
             f"cx={cx:.2f}, cy={cy:.2f}, dist={np.round(self.dist, 6).tolist()})"
         )
 
-    def scaled_to(self, width: int, height: int) -> "CameraIntrinsics":
+    def scaled_to(self, width: int, height: int) -> CameraIntrinsics:
         """The same camera at another resolution of the same field of view.
 
         Cameras offer several resolutions of one sensor readout; K scales with them while the
@@ -159,7 +159,7 @@ class CameraIntrinsics:
     @staticmethod
     def load(
         path: str | Path, *, image_id: int | None = None, image_size: tuple[int, int] | None = None
-    ) -> "CameraIntrinsics":
+    ) -> CameraIntrinsics:
         """Read intrinsics from an OpenCV, ROS camera_info or BOP file (detected from content).
 
         Args:
@@ -182,6 +182,8 @@ class CameraIntrinsics:
         stripped = text.lstrip()
         if stripped.startswith("%YAML") or stripped.startswith("<?xml") or "!!opencv-matrix" in text:
             return load_opencv(path)
+        from runtime.ros_camera import load_ros_yaml
+
         return load_ros_yaml(path)
 
 
@@ -274,160 +276,6 @@ def save_opencv(intrinsics: CameraIntrinsics, path: str | Path) -> None:
 
 
 # --- ROS camera_info YAML -----------------------------------------------------------------------
-
-_ROS_MODELS = {"plumb_bob": (5,), "rational_polynomial": (8,)}
-
-
-def load_ros_yaml(path: str | Path) -> CameraIntrinsics:
-    """Read a ROS ``camera_info`` YAML file (``camera_calibration``'s output).
-
-    Supports the ``plumb_bob`` and ``rational_polynomial`` distortion models (OpenCV's own);
-    ``equidistant`` (fisheye) is a different lens model and is refused.
-    """
-    path = Path(path)
-    doc = _parse_simple_yaml(_read_text(path), path)
-    try:
-        width, height = doc["image_width"], doc["image_height"]
-        cm = doc["camera_matrix"]
-        K = np.array(cm["data"], dtype=np.float64).reshape(int(cm["rows"]), int(cm["cols"]))
-    except KeyError as e:
-        raise IntrinsicsError(f"{path}: ROS camera_info is missing {e}") from None
-    except (TypeError, ValueError) as e:
-        raise IntrinsicsError(f"{path}: malformed camera_matrix: {e}") from None
-    model = doc.get("distortion_model", "plumb_bob")
-    dist_doc = doc.get("distortion_coefficients", {"data": []})
-    try:
-        dist = np.array(dist_doc["data"], dtype=np.float64).reshape(-1)
-    except (KeyError, TypeError, ValueError) as e:
-        raise IntrinsicsError(f"{path}: malformed distortion_coefficients: {e}") from None
-    if model not in _ROS_MODELS:
-        raise IntrinsicsError(
-            f"{path}: distortion model {model!r} is not supported (only plumb_bob and "
-            "rational_polynomial, which are OpenCV's model; fisheye/equidistant lenses need "
-            "cv2.fisheye)"
-        )
-    if not isinstance(width, (int, float)) or not isinstance(height, (int, float)):
-        raise IntrinsicsError(f"{path}: image_width/image_height must be numbers")
-    try:
-        return CameraIntrinsics(K=K, dist=dist, width=width, height=height)
-    except IntrinsicsError as e:
-        raise IntrinsicsError(f"{path}: {e}") from None
-
-
-def save_ros_yaml(intrinsics: CameraIntrinsics, path: str | Path, camera_name: str = "camera") -> None:
-    """Write intrinsics as a ROS ``camera_info`` YAML file (plumb_bob or rational_polynomial).
-
-    The rectification matrix is the identity and the projection matrix is ``[K | 0]``, as for a
-    monocular camera.
-    """
-    d = intrinsics.dist
-    if d.size <= 5:
-        model, n = "plumb_bob", 5
-    elif d.size <= 8:
-        model, n = "rational_polynomial", 8
-    else:
-        raise IntrinsicsError(
-            f"ROS camera_info holds at most 8 distortion coefficients, these intrinsics have {d.size}"
-        )
-    dist = np.zeros(n)
-    dist[: d.size] = d
-    if not re.fullmatch(r"[A-Za-z0-9_./-]+", camera_name):
-        raise IntrinsicsError(f"camera name {camera_name!r} must be letters, digits, _ . / -")
-    P = np.hstack([intrinsics.K, np.zeros((3, 1))])
-
-    def mat(name: str, m: np.ndarray) -> str:
-        rows, cols = (1, m.size) if m.ndim == 1 else m.shape
-        data = ", ".join(repr(float(v)) for v in m.reshape(-1))
-        return f"{name}:\n  rows: {rows}\n  cols: {cols}\n  data: [{data}]\n"
-
-    text = (
-        f"image_width: {intrinsics.width}\n"
-        f"image_height: {intrinsics.height}\n"
-        f"camera_name: {camera_name}\n"
-        + mat("camera_matrix", intrinsics.K)
-        + f"distortion_model: {model}\n"
-        + mat("distortion_coefficients", dist)
-        + mat("rectification_matrix", np.eye(3))
-        + mat("projection_matrix", P)
-    )
-    Path(path).write_text(text, encoding="utf-8")
-
-
-def _parse_scalar(s: str):
-    s = s.strip()
-    if len(s) >= 2 and s[0] == s[-1] and s[0] in "'\"":
-        return s[1:-1]
-    try:
-        return int(s)
-    except ValueError:
-        pass
-    try:
-        return float(s)
-    except ValueError:
-        return s
-
-
-def _strip_comment(line: str) -> str:
-    # '#' starts a comment only at the line start or after whitespace (YAML's rule)
-    m = re.search(r"(^|\s)#", line)
-    return line[: m.start()] if m else line
-
-
-def _parse_simple_yaml(text: str, path: Path) -> dict:
-    """Parse the two-level YAML subset camera_info files use.
-
-    Top-level ``key: scalar``, or ``key:`` followed by an indented mapping whose values are
-    scalars, flow lists ``[a, b, ...]`` (which may span lines) or block lists (``key:`` then
-    ``- item`` lines). Anything else is rejected with its line number rather than guessed at.
-    """
-    lines = [_strip_comment(line).rstrip() for line in text.splitlines()]
-    doc: dict = {}
-    mapping: dict | None = None  # the indented mapping under the last bare top-level key
-    block: list | None = None  # the block list under the last bare nested key
-    i = 0
-    while i < len(lines):
-        raw, lineno = lines[i], i + 1
-        i += 1
-        body = raw.strip()
-        if not body or body in ("---", "...") or body.startswith("%"):
-            continue  # blank, document markers, directives such as %YAML 1.0
-        indent = len(raw) - len(raw.lstrip(" "))
-        if body.startswith("- ") or body == "-":
-            if block is None or indent == 0:
-                raise IntrinsicsError(f"{path}:{lineno}: unexpected list item")
-            block.append(_parse_scalar(body[1:]))
-            continue
-        m = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)\s*:(?:\s+(.*))?", body)
-        if not m:
-            raise IntrinsicsError(f"{path}:{lineno}: cannot parse {body!r} as camera_info YAML")
-        key, value = m.group(1), (m.group(2) or "").strip()
-        block = None
-        if indent == 0:
-            target, mapping = doc, None
-        elif mapping is not None:
-            target = mapping
-        else:
-            raise IntrinsicsError(f"{path}:{lineno}: unexpected indentation")
-        if value.startswith("["):
-            # a flow list may continue over several lines until its closing bracket
-            while "]" not in value and i < len(lines):
-                value += " " + lines[i].strip()
-                i += 1
-            if not value.endswith("]"):
-                raise IntrinsicsError(f"{path}:{lineno}: unterminated list for {key!r}")
-            inner = value[1:-1].strip()
-            target[key] = [_parse_scalar(v) for v in inner.split(",")] if inner else []
-        elif value:
-            target[key] = _parse_scalar(value)
-        elif indent == 0:
-            mapping = target[key] = {}
-        else:
-            block = target[key] = []
-    return doc
-
-
-# --- BOP ----------------------------------------------------------------------------------------
-
 
 def load_bop(
     path: str | Path, *, image_id: int | None = None, image_size: tuple[int, int] | None = None

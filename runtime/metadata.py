@@ -41,6 +41,15 @@ class ObjectInfo:
     bbox_min: tuple[float, float, float]
     bbox_size: tuple[float, float, float]
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ObjectInfo:
+        """From its JSON form (model metadata, checkpoints); KeyError / ValueError / TypeError
+        on a missing or malformed field, for the caller to name its file."""
+        return cls(obj_id=int(d["obj_id"]), name=str(d["name"]), diameter=float(d["diameter"]),
+                   symmetric=bool(d["symmetric"]),
+                   bbox_min=tuple(float(v) for v in d["bbox_min"]),
+                   bbox_size=tuple(float(v) for v in d["bbox_size"]))
+
     def corners(self) -> list[tuple[float, float, float]]:
         """The 8 corners [m] of the model's axis-aligned 3D box."""
         (x0, y0, z0), (sx, sy, sz) = self.bbox_min, self.bbox_size
@@ -81,7 +90,7 @@ class ModelMetadata:
         return json.dumps(asdict(self), sort_keys=True)
 
     @staticmethod
-    def from_json(text: str) -> "ModelMetadata":
+    def from_json(text: str) -> ModelMetadata:
         redo = "re-export the model with `poselectr export`"
         try:
             d = json.loads(text)
@@ -98,17 +107,7 @@ class ModelMetadata:
                 "of poselectr or upgrade the runtime"
             )
         try:
-            objects = tuple(
-                ObjectInfo(
-                    obj_id=int(o["obj_id"]),
-                    name=str(o["name"]),
-                    diameter=float(o["diameter"]),
-                    symmetric=bool(o["symmetric"]),
-                    bbox_min=tuple(o["bbox_min"]),
-                    bbox_size=tuple(o["bbox_size"]),
-                )
-                for o in d.pop("objects")
-            )
+            objects = tuple(ObjectInfo.from_dict(o) for o in d.pop("objects"))
             for key in ("mean", "std"):
                 d[key] = tuple(d[key])
             return ModelMetadata(objects=objects, **d)

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE
-from runtime.session import ModelLoadError, PoseSession, parse_metadata
+from runtime.model_file import parse_metadata
+from runtime.session import ModelLoadError, PoseSession
 
 
 class OpenVinoSession(PoseSession):

@@ -15,15 +15,8 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.errors import PoselectrError
-from runtime.geometry import ROTATION_MODES, TRANSLATION_MODES
-from runtime.metadata import (
-    INPUT_IMAGE,
-    INPUT_OBJECT,
-    METADATA_KEY,
-    OUTPUT_POSE,
-    MetadataError,
-    ModelMetadata,
-)
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, MetadataError, ModelMetadata
+from runtime.model_file import parse_metadata
 
 OPTIMIZATION_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -31,7 +24,6 @@ OPTIMIZATION_LEVELS = {
     "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
     "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
 }
-COLOURS = ("RGB", "BGR")
 
 
 class ModelLoadError(PoselectrError):
@@ -281,38 +273,11 @@ class PoseSession:
         )
 
 
-def parse_metadata(path: Path, props: dict[str, str]) -> ModelMetadata:
-    """The checked runtime contract from a model file's metadata properties (any backend).
-
-    Raises:
-        MetadataError: no poselectr entry, an unknown schema, or values that would make
-            preprocessing or decoding wrong.
-    """
-    if METADATA_KEY not in props:
-        found = ", ".join(sorted(props)) or "none"
-        raise MetadataError(
-            f"{path} has no '{METADATA_KEY}' metadata (metadata keys found: {found}); "
-            "it was not written by `poselectr export`, so its preprocessing and outputs are "
-            "unknown — export the model with poselectr"
-        )
-    try:
-        meta = ModelMetadata.from_json(props[METADATA_KEY])
-    except MetadataError as e:
-        raise MetadataError(f"{path}: {e}") from None
-    problems = _metadata_problems(meta)
-    if problems:
-        raise MetadataError(
-            f"{path}: invalid poselectr metadata: {'; '.join(problems)}; re-export the "
-            "model with `poselectr export`"
-        )
-    return meta
-
-
 BACKENDS = ("onnxruntime", "openvino")
 
 
 def open_session(path: str | os.PathLike, backend: str = "onnxruntime", *, threads: int = 2,
-                 **options) -> "PoseSession":
+                 **options) -> PoseSession:
     """A session on `backend` for an exported model; both read the same file and metadata.
 
     Args:
@@ -330,31 +295,3 @@ def open_session(path: str | os.PathLike, backend: str = "onnxruntime", *, threa
 
         return OpenVinoSession(path, threads=threads)
     raise ModelLoadError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-
-
-def _metadata_problems(meta: ModelMetadata) -> list[str]:
-    """What in otherwise well-formed metadata would make preprocessing or decoding wrong."""
-    problems = []
-    size = meta.input_size
-    if isinstance(size, bool) or not isinstance(size, int) or size <= 0:
-        problems.append(f"input_size must be a positive integer, got {meta.input_size!r}")
-    if meta.translation not in TRANSLATION_MODES:
-        problems.append(f"translation mode {meta.translation!r} is not one of {TRANSLATION_MODES}")
-    if meta.rotation not in ROTATION_MODES:
-        problems.append(f"rotation mode {meta.rotation!r} is not one of {ROTATION_MODES}")
-    if meta.colour not in COLOURS:
-        problems.append(f"colour {meta.colour!r} is not one of {COLOURS}")
-    for key in ("mean", "std"):
-        v = getattr(meta, key)
-        if len(v) != 3 or not all(isinstance(x, (int, float)) and np.isfinite(x) for x in v):
-            problems.append(f"{key} must be 3 finite numbers, got {v!r}")
-    if len(meta.std) == 3 and not all(isinstance(x, (int, float)) and x > 0 for x in meta.std):
-        problems.append(f"std must be positive, got {meta.std!r}")
-    if not (isinstance(meta.crop_scale, (int, float)) and meta.crop_scale > 0):
-        problems.append(f"crop_scale must be positive, got {meta.crop_scale!r}")
-    if not meta.objects:
-        problems.append("no objects")
-    ids = [o.obj_id for o in meta.objects]
-    if len(set(ids)) != len(ids):
-        problems.append(f"object ids repeat: {ids}")
-    return problems

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Same-budget comparisons that chose the edge preset's backbone and the default loss (issue 12):
+# Same-budget comparisons that chose the edge preset's backbone and the default loss (docs/RESULTS.md):
 # each run trains for MINUTES of wall clock on online-rendered benchmark crops with one schedule,
 # validating on 300 crops of data/synth's train split (held out: online training never reads
 # it), and the table prints each run's best validation ADD(-S) 0.1d. Nothing reads the test split.

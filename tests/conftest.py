@@ -8,8 +8,8 @@ import pytest
 @pytest.fixture(scope="session")
 def small_bop(tmp_path_factory):
     """3 objects (one symmetric), 4 train scenes x 6 images, 1 test scene of 6, at 320x240."""
-    from poselectr.data.objects import builtin_objects
-    from poselectr.data.synth import SplitSpec, SynthConfig, generate, scaled_linemod_k
+    from poselectr.synth.generate import SplitSpec, SynthConfig, generate, scaled_linemod_k
+    from poselectr.synth.objects import builtin_objects
 
     root = tmp_path_factory.mktemp("small_bop")
     cfg = SynthConfig(width=320, height=240, K=scaled_linemod_k(320, 240),

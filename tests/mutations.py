@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 TIMEOUT_S = 600  # per mutant
-PACKAGES = ("poselectr", "runtime", "export", "calibration", "viz")
+PACKAGES = ("poselectr", "runtime", "export", "calibration", "viz", "bench")
 
 
 @dataclass(frozen=True)
@@ -133,10 +133,10 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "calib-set-ignores-boxes",
-        "calibration/calib_set.py",
+        "export/calib_set.py",
         "box = None if det[1] is None else [det[1]]",
         "box = None",
-        ["tests/calibration/test_calib_set.py"],
+        ["tests/export/test_calib_set.py"],
         "calibration crops ignore the detection boxes and crop the whole frame",
     ),
     Mutant(
@@ -177,7 +177,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "bench-paired-ratio-inverted",
-        "poselectr/commands/bench.py",
+        "bench/stats.py",
         'a["round_medians"][i] / b["round_medians"][i]',
         'b["round_medians"][i] / a["round_medians"][i]',
         ["tests/benchmarks/test_bench.py"],
@@ -185,7 +185,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "bench-target-met-flipped",
-        "poselectr/commands/bench.py",
+        "bench/report.py",
         'met = None if value is None else bool(value <= target if better == "<=" else value >= target)',
         'met = None if value is None else not (value <= target if better == "<=" else value >= target)',
         ["tests/benchmarks/test_bench.py"],
@@ -193,15 +193,31 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "bop-csv-r-transposed",
-        "poselectr/metrics.py",
+        "runtime/metrics.py",
         'R = " ".join(f"{v:.6f}" for v in np.reshape(r["R"], 9))',
         'R = " ".join(f"{v:.6f}" for v in np.reshape(np.transpose(r["R"]), 9))',
-        ["tests/poselectr/test_metrics.py"],
+        ["tests/runtime/test_metrics.py"],
         "the BOP csv writer writes R transposed (column-major)",
     ),
     Mutant(
+        "adds-nearest-reversed",
+        "runtime/metrics.py",
+        "return float(cKDTree(est).query(gt, k=1)[0].mean())",
+        "return float(cKDTree(gt).query(est, k=1)[0].mean())",
+        ["tests/runtime/test_metrics.py"],
+        "ADD-S takes each estimated point's nearest ground-truth point (the reverse of BOP's adi)",
+    ),
+    Mutant(
+        "adds-fallback-is-add",
+        "runtime/metrics.py",
+        "total += np.linalg.norm(g - est[d2.argmin(axis=1)], axis=1).sum()",
+        "total += np.linalg.norm(g - est[start:start + chunk], axis=1).sum()",
+        ["tests/runtime/test_metrics.py"],
+        "without scipy, ADD-S pairs each point with its own image, which is ADD",
+    ),
+    Mutant(
         "cli-rerun-no-poses",
-        "runtime/cli.py",
+        "runtime/commands/run.py",
         "frame.index, pipeline.last_image, pipeline.last_K, valid, meta.objects,",
         "frame.index, pipeline.last_image, pipeline.last_K, [], meta.objects,",
         ["tests/runtime/test_runtime_cli.py::test_rerun_recording"],
@@ -295,7 +311,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "drift-evaluator-self",
-        "export/cli.py",
+        "export/commands/export.py",
         'return -drift(cache["ref"], records(path), cache["points"])',
         'return -drift(cache["ref"], records(reference), cache["points"])',
         ["tests/export/test_accuracy_aware.py::test_drift_budget_scores_pose_drift_against_fp32"],
@@ -327,10 +343,10 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "synth-position-ids",
-        "poselectr/data/synth.py",
+        "poselectr/synth/generate.py",
         "gts.append(bop_writer.gt_entry(p.R, p.t, self.obj_ids[p.mesh]))",
         "gts.append(bop_writer.gt_entry(p.R, p.t, p.mesh + 1))",
-        ["tests/poselectr/data/test_synth_bop_models.py::test_bop_models_keep_their_ids_and_symmetries_through_synth"],
+        ["tests/poselectr/synth/test_synth_bop_models.py::test_bop_models_keep_their_ids_and_symmetries_through_synth"],
         "renders of a BOP models folder are labelled 1..N instead of the BOP ids",
     ),
 ]

@@ -38,6 +38,7 @@ import numpy as np
 
 from runtime.errors import PoselectrError
 from runtime.metadata import ObjectInfo
+from runtime.metrics import pose_error
 from viz.overlay import (
     ObjectsLike,
     PoseLike,
@@ -124,6 +125,7 @@ def corner_add(obj: ObjectInfo, R: np.ndarray, t: np.ndarray, R_gt: np.ndarray,
     The box corners stand in for the model's points, which the runtime does not carry. For a
     translation error this equals the mesh ADD exactly; for a rotation error it is larger than
     the mesh ADD, because corners lie farther from the origin than the average surface point.
+    The metric is the evaluation's own (`runtime.metrics.pose_error`), on the corners.
 
     Args:
         obj: the object (its box [m] and symmetry).
@@ -132,13 +134,7 @@ def corner_add(obj: ObjectInfo, R: np.ndarray, t: np.ndarray, R_gt: np.ndarray,
     Returns:
         The error [m].
     """
-    c = np.asarray(obj.corners(), dtype=np.float64)
-    est = c @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
-    gt = c @ np.asarray(R_gt, dtype=np.float64).T + np.asarray(t_gt, dtype=np.float64).reshape(1, 3)
-    if obj.symmetric:
-        d = np.linalg.norm(gt[:, None, :] - est[None, :, :], axis=2)
-        return float(d.min(axis=1).mean())
-    return float(np.linalg.norm(est - gt, axis=1).mean())
+    return pose_error(R, t, R_gt, t_gt, obj.corners(), obj.symmetric)
 
 
 class RerunLogger:
@@ -482,7 +478,7 @@ class RerunLogger:
         finally:
             self.rec.disconnect()
 
-    def __enter__(self) -> "RerunLogger":
+    def __enter__(self) -> RerunLogger:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -2,7 +2,8 @@
 
 Frames come from `SyntheticSource` (OpenGL, with ground truth); boxes are the visible pixels a
 detector would box, every frame, or with ``--track`` on the first frame only (then each box
-follows its object's pose, `runtime.tracking`); the torch-free runtime (`PosePipeline`) estimates the poses; each pose is
+follows its object's pose, `runtime.tracking`); the torch-free runtime (`PosePipeline`)
+estimates the poses; each pose is
 scored against the ground truth (ADD, or ADD-S for symmetric objects, over the mesh) and
 everything is logged to Rerun (`demo.rrd`, or a spawned viewer).
 """
@@ -10,7 +11,6 @@ everything is logged to Rerun (`demo.rrd`, or a spawned viewer).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 HELP = "run the shipped edge int8 model on a synthetic moving scene; print poses and ADD; save demo.rrd"
@@ -43,10 +43,10 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from poselectr.data.objects import builtin_objects
-    from poselectr.data.synthetic_source import SyntheticSource
-    from poselectr.metrics import pose_error
+    from poselectr.synth.moving_scene import SyntheticSource
+    from poselectr.synth.objects import builtin_objects
     from runtime.errors import PoselectrError
+    from runtime.metrics import pose_error
     from runtime.pipeline import PosePipeline
     from runtime.postprocess import Pose
     from runtime.session import open_session

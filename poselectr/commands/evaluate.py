@@ -14,7 +14,7 @@ HELP = "evaluate a checkpoint or an exported ONNX model on a BOP split: ADD(-S) 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from poselectr.commands.common import add_data_arguments
+    from poselectr.data.arguments import add_data_arguments
 
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--checkpoint", type=Path, help="PyTorch checkpoint (.pt)")
@@ -28,46 +28,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inference engine for the .onnx files (openvino: pip install openvino)")
 
 
-def evaluate_predictor(predictor, objects, input_size: int, translation: str, rotation: str, data: Path,
-                       split: str, limit: int = 0, batch_size: int = 64, k: float = 0.1,
-                       targets=None, detections=None):
-    """(summary, records) of any predictor (see poselectr.evaluate) on a BOP split.
-
-    Args:
-        predictor: images (B, 3, S, S) + obj_index (B,) -> (B, 12) outputs.
-        objects: the model's objects (runtime.metadata.ObjectInfo, metres), obj_index order.
-        input_size, translation, rotation: the model's crop size [px] and output encodings.
-        data, split, limit, targets, detections: the crops (see commands.common.eval_dataset).
-    """
-    from poselectr.commands.common import eval_dataset, eval_misses, model_points
-    from poselectr.evaluate import predict, score
-    from poselectr.train import iterate
-    from runtime.errors import PoselectrError
-
-    ids = [o.obj_id for o in objects]
-    ds = eval_dataset(data, split, ids, input_size, translation, limit, targets=targets,
-                      detections=detections)
-    present = [i for i in ids if i in ds.reader.objects]
-    if not present:
-        raise PoselectrError(f"none of the model's objects {ids} is in {data}/models/models_info.json "
-                             f"(ids {ds.reader.obj_ids}); evaluate on the dataset it was trained for")
-    records = predict(predictor, iterate(ds, batch_size), translation, rotation)
-    summary = score(records, list(objects), model_points(ds.reader, present), k, eval_misses(ds))
-    return summary, records
-
-
 def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0,
                         batch_size: int = 64, k: float = 0.1, targets=None, detections=None):
     """(summary, records, objects, title) of a checkpoint on a split (fp32 PyTorch)."""
     from poselectr.checkpoint import model_from_checkpoint
-    from poselectr.commands.common import objects_from_checkpoint
-    from poselectr.train import torch_predictor
+    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
 
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
     objects = objects_from_checkpoint(ckpt)
     m = cfg.model
-    summary, records = evaluate_predictor(torch_predictor(model), objects, m.input_size, m.translation,
-                                          m.rotation, data, split, limit, batch_size, k, targets, detections)
+    crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit,
+                           targets=targets, detections=detections)
+    summary, records = crops.evaluate(torch_predictor(model), batch_size, k)
     return summary, records, objects, f"{cfg.preset}/{cfg.variant}"
 
 
@@ -76,13 +48,14 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
                   backend: str = "onnxruntime"):
     """(summary, records, objects, title) of an exported ONNX file, run by the runtime's session
     on `backend` (onnxruntime or openvino)."""
+    from poselectr.evaluate import evaluation_set
     from runtime.session import open_session
 
     sess = open_session(path, backend, threads=threads)
     meta = sess.metadata
-    summary, records = evaluate_predictor(sess.infer, meta.objects, meta.input_size, meta.translation,
-                                          meta.rotation, data, split, limit, batch_size, k, targets,
-                                          detections)
+    crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
+                           limit, targets=targets, detections=detections)
+    summary, records = crops.evaluate(sess.infer, batch_size, k)
     return summary, records, meta.objects, f"{Path(path).name} ({backend})"
 
 
@@ -90,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from poselectr.evaluate import markdown_table, plot_accuracy_curves, save_summary
-    from poselectr.metrics import write_bop_csv
+    from runtime.metrics import write_bop_csv
 
     torch.set_num_threads(args.threads)
     common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,

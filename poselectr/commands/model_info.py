@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from poselectr.config import make_config
-    from poselectr.profile import profile_model
+    from poselectr.model_cost import profile_model
 
     cfg = make_config(args.preset, args.variant)
     prof = profile_model(cfg, threads=args.threads, runs=args.runs)

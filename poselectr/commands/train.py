@@ -110,7 +110,6 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from poselectr.commands.common import model_points, runtime_objects
     from poselectr.data.bop import BopReader
     from poselectr.data.dataset import PoseCropDataset
     from poselectr.symmetry import symmetry_transforms
@@ -157,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         keep = np.sort(np.random.default_rng(0).choice(len(val_set), args.val_limit, replace=False))
         val_set.instances = [val_set.instances[i] for i in keep]
         val_set.det_boxes = [val_set.det_boxes[i] for i in keep]
-    objects = runtime_objects(reader, obj_ids)
+    objects = tuple(reader.objects[i].info() for i in obj_ids)
     source = ("rendered online" if args.online else f"{len(train_scenes)} scenes")
     print(f"training {cfg.preset}/{cfg.variant} ({m.backbone}, {cfg.train.loss.kind} loss) on "
           f"{len(train_set)} crops per epoch of {len(obj_ids)} objects ({source}); validating on "
@@ -167,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         weights = None  # no ResNet ImageNet weights install from the registries
     symmetries = {o: symmetry_transforms(reader.objects[o].symmetries_continuous,
                                          reader.objects[o].symmetries_discrete) for o in obj_ids}
-    result = train(cfg, train_set, val_set, objects, model_points(reader, obj_ids), args.out,
+    result = train(cfg, train_set, val_set, objects, {i: reader.model_points(i, n=1000) for i in obj_ids}, args.out,
                    resume=args.resume, threads=args.threads or None,
                    checkpoint_every=args.checkpoint_every, time_budget_s=args.time_budget * 60.0,
                    progress=not args.no_progress, backbone_weights=weights, symmetries=symmetries)

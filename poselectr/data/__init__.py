@@ -1,4 +1,4 @@
-"""Data: the synthetic BOP engine (`synth`, `render`, `scenes`, `objects`, `bop_writer`), the BOP
-reader (`bop`), the torch crop dataset (`dataset`, the only module here that imports torch) and its
-augmentation (`augment`). Importing this package imports none of them.
+"""Data for training and evaluation: the BOP reader (`bop`), the torch crop dataset (`dataset`, with
+`online`, crops rendered on the fly by the synthetic engine in `poselectr.synth`) and its augmentation
+(`augment`). Importing this package imports none of them.
 """

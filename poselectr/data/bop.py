@@ -24,14 +24,41 @@ from typing import Any, Iterable
 import numpy as np
 
 from runtime.errors import PoselectrError
+from runtime.metadata import ObjectInfo
 
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif")
 
 
+def parse_symmetries(entry: dict, path: Path, obj_id: int) -> tuple[
+        tuple[tuple[np.ndarray, np.ndarray], ...], tuple[np.ndarray, ...]]:
+    """The symmetries of one models_info.json entry, converted from mm to metres.
+
+    Returns:
+        (continuous, discrete): continuous ones as (axis (3,), offset (3,) [m]) pairs, discrete
+        ones as (4, 4) transforms with the translation in metres.
+
+    Raises:
+        PoselectrError: a malformed entry, named with its file and object.
+    """
+    try:
+        cont = tuple((np.asarray(s["axis"], dtype=np.float64).reshape(3),
+                      np.asarray(s.get("offset", (0, 0, 0)), dtype=np.float64).reshape(3) / 1000.0)
+                     for s in entry.get("symmetries_continuous", []))
+        disc = []
+        for m in entry.get("symmetries_discrete", []):
+            m = np.asarray(m, dtype=np.float64).reshape(4, 4).copy()
+            m[:3, 3] /= 1000.0
+            disc.append(m)
+    except (KeyError, TypeError, ValueError) as e:
+        raise PoselectrError(f"{path}: object {obj_id} has a malformed symmetry ({e}); BOP gives "
+                             f"continuous ones as axis + offset [mm], discrete ones as 16 numbers") from e
+    return cont, tuple(disc)
+
+
 @dataclass(frozen=True)
-class ObjectInfo:
+class BopObject:
     """One object of the dataset (from models_info.json, converted to metres).
 
     Attributes:
@@ -56,6 +83,12 @@ class ObjectInfo:
     def symmetric(self) -> bool:
         """True when BOP declares any symmetry: such objects are scored with ADD-S."""
         return bool(self.symmetries_continuous or self.symmetries_discrete)
+
+    def info(self) -> ObjectInfo:
+        """The object as the model file and the runtime carry it (`runtime.metadata.ObjectInfo`)."""
+        return ObjectInfo(obj_id=self.obj_id, name=self.name, diameter=float(self.diameter),
+                          symmetric=self.symmetric, bbox_min=tuple(float(v) for v in self.min),
+                          bbox_size=tuple(float(v) for v in self.size))
 
 
 @dataclass(frozen=True)
@@ -144,26 +177,18 @@ class BopReader:
         info_path = self.models_path / "models_info.json"
         raw = _int_keys(load_json(info_path, "the object list with diameters and symmetries"), info_path)
         names = self._names()
-        self.objects: dict[int, ObjectInfo] = {}
+        self.objects: dict[int, BopObject] = {}
         for obj_id, d in sorted(raw.items()):
             try:
-                cont = tuple(
-                    (np.asarray(s["axis"], dtype=np.float64), np.asarray(s.get("offset", [0, 0, 0]), dtype=np.float64) / 1000.0)
-                    for s in d.get("symmetries_continuous", [])
-                )
-                disc = []
-                for m in d.get("symmetries_discrete", []):
-                    m = np.asarray(m, dtype=np.float64).reshape(4, 4).copy()
-                    m[:3, 3] /= 1000.0
-                    disc.append(m)
-                self.objects[obj_id] = ObjectInfo(
+                cont, disc = parse_symmetries(d, info_path, obj_id)
+                self.objects[obj_id] = BopObject(
                     obj_id=obj_id,
                     name=names.get(obj_id, f"obj_{obj_id:06d}"),
                     diameter=float(d["diameter"]) / 1000.0,
                     min=np.array([d["min_x"], d["min_y"], d["min_z"]], dtype=np.float64) / 1000.0,
                     size=np.array([d["size_x"], d["size_y"], d["size_z"]], dtype=np.float64) / 1000.0,
                     symmetries_continuous=cont,
-                    symmetries_discrete=tuple(disc),
+                    symmetries_discrete=disc,
                 )
             except (KeyError, ValueError, TypeError) as e:
                 raise PoselectrError(

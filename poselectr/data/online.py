@@ -28,9 +28,9 @@ import torch
 
 from poselectr.data.augment import ColorAugment
 from poselectr.data.dataset import IMAGENET_MEAN, IMAGENET_STD
-from poselectr.data.objects import ObjectModel, builtin_objects, load_user_mesh, occluder_shapes
-from poselectr.data.scenes import SceneParams, sample_scene, scene_background, sensor_effects
-from poselectr.data.synth import isolated_inside
+from poselectr.synth.objects import ObjectModel, builtin_objects, load_user_mesh, occluder_shapes
+from poselectr.synth.scenes import SceneParams, sample_scene, scene_background, sensor_effects
+from poselectr.synth.generate import isolated_inside
 from runtime.errors import PoselectrError
 from runtime.geometry import TRANSLATION_MODES, encode_rotation, encode_translation, square_box
 from runtime.preprocess import crop as runtime_crop
@@ -50,7 +50,7 @@ def dataset_meshes(root: str | Path) -> tuple[list[int], list[ObjectModel]]:
     info_path = root / "synth_info.json"
     if info_path.is_file():
         info = json.loads(info_path.read_text())
-        from poselectr.data.objects import BUILTIN
+        from poselectr.synth.objects import BUILTIN
 
         names = [o["name"] for o in info.get("objects", [])]
         if names and all(n in BUILTIN for n in names):
@@ -65,7 +65,7 @@ def dataset_meshes(root: str | Path) -> tuple[list[int], list[ObjectModel]]:
 def scene_distribution(root: str | Path) -> tuple[SceneParams, np.ndarray, int, int, int]:
     """(scene params, K (3, 3) [px], width, height, objects per image) from a root's
     synth_info.json, or the engine's defaults for a root that has none."""
-    from poselectr.data.synth import LINEMOD_K
+    from poselectr.synth.generate import LINEMOD_K
 
     path = Path(root) / "synth_info.json"
     if not path.is_file():
@@ -158,7 +158,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
         self._reset()
 
     def _setup(self) -> None:
-        from poselectr.data.render import Renderer
+        from poselectr.synth.render import Renderer
 
         self._occluders = occluder_shapes() if self.use_occluders else []
         self._all_diameters = self.diameters + [1.0] * len(self._occluders)

@@ -138,7 +138,7 @@ class EfficientNetLite(nn.Module):
             return []
         return [self._conv_stem, self._bn0, *self._blocks[:self.frozen_blocks]]
 
-    def train(self, mode: bool = True) -> "EfficientNetLite":
+    def train(self, mode: bool = True) -> EfficientNetLite:
         super().train(mode)
         for m in self._frozen_modules():
             m.eval()
@@ -176,7 +176,7 @@ def load_lite0_weights(model: EfficientNetLite, path: str | Path | None = None) 
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise PoselectrError(f"cannot read backbone weights {path} ({e}); pass a PyTorch state dict")
+        raise PoselectrError(f"cannot read backbone weights {path} ({e}); pass a PyTorch state dict") from None
     if not isinstance(state, dict):
         raise PoselectrError(f"{path} is not a state dict")
     own = model.state_dict()

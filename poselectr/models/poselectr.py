@@ -10,8 +10,8 @@ from torch import nn
 from poselectr.config import ModelConfig
 from poselectr.layers import AttentionBlock, DistillingLayer, PolynomialGraphConv
 from poselectr.layers.positional import sincos_2d
-from poselectr.models.head import PoseHead
 from poselectr.models.efficientnet import LITE0_STRIDE16_BLOCKS, EfficientNetLite
+from poselectr.models.head import PoseHead
 from poselectr.models.resnet import ResNet
 from runtime.errors import PoselectrError
 

@@ -126,7 +126,7 @@ def test_efficiency_probe_and_targets(report):
 
 
 def test_paired_ratio_is_a_over_b_per_round():
-    from poselectr.commands.bench import paired_ratio
+    from bench.stats import paired_ratio
 
     a = {"round_medians": [2.0, 4.0, 3.0]}
     b = {"round_medians": [1.0, 1.0, 2.0]}
@@ -175,12 +175,14 @@ def test_bad_arguments_are_named(tiny_checkpoint, tmp_path, capsys):
 
 
 def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint, tmp_path, monkeypatch):
-    """--data goes through bench.evaluation_set (the dataset module's one entry point); here it
-    is replaced by a generated held-out set whose ground truth is the pose the untrained
-    network's output bias decodes to, for half the crops, and a pose 0.5 m away for the rest."""
+    """--data goes through evaluation_set (bench/inputs.py, the dataset module's one entry point,
+    called by bench.runner); here it is replaced by a generated held-out set whose ground truth
+    is the pose the untrained network's output bias decodes to, for half the crops, and a pose
+    0.5 m away for the rest."""
     import numpy as np
 
-    from poselectr.commands import bench
+    from bench import runner
+    from bench.inputs import random_crops
     from runtime.geometry import decode_pose
     from runtime.metadata import ModelMetadata, ObjectInfo
 
@@ -191,7 +193,7 @@ def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint
     code = np.tile([1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 1.0], (n, 1))
     R, t = decode_pose(code, K, box, "site")
     t[n // 2:, 2] += 0.5
-    batch = {"image": bench.random_crops(meta, n, seed=5), "obj_index": np.zeros(n, np.int64),
+    batch = {"image": random_crops(meta, n, seed=5), "obj_index": np.zeros(n, np.int64),
              "obj_id": np.ones(n, np.int64), "K": np.tile(K, (n, 1, 1)), "box": box, "R": R, "t": t,
              "scene_id": np.zeros(n, np.int64), "im_id": np.arange(n)}
     points = {1: np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3)),
@@ -202,7 +204,7 @@ def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint
         calls.append((data, split, limit))
         return (lambda: iter([batch])), points
 
-    monkeypatch.setattr(bench, "evaluation_set", fake_set)
+    monkeypatch.setattr(runner, "evaluation_set", fake_set)
     rc = main(["bench", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path), "--data", "DATA",
                "--data-limit", "8", "--backends", "torch-fp32,ort-fp32,ort-int8", "--threads", "1",
                "--batch", "1", "--runs", "2", "--rounds", "1", "--warmup", "1", "--max-seconds", "0.3",

@@ -9,15 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration import cli as calib_cli
 from calibration.checkerboard import (
     CalibrationError,
-    calibrate_images,
     board_points,
     calibrate_folder,
+    calibrate_images,
     find_corners,
     parse_board,
 )
+from calibration.commands import calibrate as calib_cli
 from runtime.intrinsics import CameraIntrinsics
 
 W, H = 640, 480

@@ -83,7 +83,7 @@ def test_drift_budget_scores_pose_drift_against_fp32(small_bop, tmp_path):
     poses and fp32's: zero for fp32 (and any file computing the same), positive drift for int8."""
     import shutil
 
-    from export.cli import onnx_drift_evaluator
+    from export.commands.export import onnx_drift_evaluator
     from export.quantize import quantize_int8
 
     cfg = make_config("edge", num_objects=3, input_size=64, dim=32, heads=2, head_hidden=32)

@@ -6,12 +6,13 @@ import pytest
 import torch
 
 from export.onnx_export import export_onnx
-from export.quantize import quantize_int8, read_metadata
+from export.quantize import quantize_int8
 from poselectr.config import make_config
-from poselectr.layers import legendre_basis, grid_laplacian
+from poselectr.layers import grid_laplacian, legendre_basis
 from poselectr.models import build_model
 from runtime.errors import PoselectrError
 from runtime.metadata import ModelMetadata, ObjectInfo
+from runtime.model_file import read_metadata
 
 
 def _tiny(variant="full"):
@@ -77,7 +78,7 @@ def test_bad_opset_is_named(tmp_path):
 
 def test_interrupted_write_leaves_no_partial_model(tmp_path, monkeypatch):
     model, meta = _tiny()
-    import poselectr.checkpoint as ck
+    import runtime.model_file as ck
 
     def power_cut(fd):  # the bytes are in the temporary file, not yet on disk under its name
         raise KeyboardInterrupt

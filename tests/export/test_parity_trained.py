@@ -18,8 +18,8 @@ ASSETS = Path(__file__).resolve().parents[2] / "poselectr" / "assets"
 @pytest.fixture(scope="module")
 def heldout(tmp_path_factory):
     """Held-out scenes of all built-in objects (a seed the training data never used)."""
-    from poselectr.data.objects import builtin_objects
-    from poselectr.data.synth import SplitSpec, SynthConfig, generate
+    from poselectr.synth.generate import SplitSpec, SynthConfig, generate
+    from poselectr.synth.objects import builtin_objects
 
     root = tmp_path_factory.mktemp("heldout")
     cfg = SynthConfig(splits=(SplitSpec("train", 12, 3), SplitSpec("test", 60, 3)), images_per_scene=60,

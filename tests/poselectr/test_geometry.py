@@ -45,3 +45,11 @@ def test_gradient_is_finite_at_exact_rotations():
     u, _, vh = torch.linalg.svd(svd_route)
     ((u @ vh) * g).sum().backward()
     assert not torch.isfinite(svd_route.grad).all()  # why the custom backward exists
+
+
+def test_projection_of_any_matrix_matches_numpy_and_is_a_rotation():
+    m = np.random.default_rng(1).normal(size=(16, 9))
+    R = project_to_so3(torch.from_numpy(m)).numpy()
+    np.testing.assert_allclose(R, np_project_to_so3(m), atol=1e-10)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-10)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-10)

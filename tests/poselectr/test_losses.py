@@ -65,8 +65,8 @@ def test_pm_translation_term_is_metric_in_diameters():
     t = torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)
     box = torch.tensor([325.3, 242.0, 100.0], dtype=torch.float64)
     pred = _target(R, t + torch.tensor([0.0, 0.0, 0.02], dtype=torch.float64), box)[None]  # 2 cm deeper
-    _, parts = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(), torch.zeros(1, dtype=torch.long),
-                       K[None].float(), box[None].float())
+    _, parts = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(),
+                       torch.zeros(1, dtype=torch.long), K[None].float(), box[None].float())
     assert parts["loss_trans"].item() == pytest.approx(0.2, rel=1e-3)  # 0.02 m / 0.1 m diameter
     assert parts["loss_rot"].item() < 1e-6
 
@@ -78,8 +78,8 @@ def test_pm_gradient_reaches_the_depth_code():
     pred = _target(R, t, box)[None].clone()
     pred[0, 11] += 0.1
     pred.requires_grad_(True)
-    loss, _ = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(), torch.zeros(1, dtype=torch.long),
-                      K[None].float(), box[None].float())
+    loss, _ = loss_fn(pred, _target(R, t, box)[None], R[None].float(), t[None].float(),
+                      torch.zeros(1, dtype=torch.long), K[None].float(), box[None].float())
     loss.backward()
     assert pred.grad[0, 11] > 0 and pred.grad[0, :9].abs().max() < 1e-6
 

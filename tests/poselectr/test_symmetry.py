@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from poselectr.data.objects import builtin_objects
 from poselectr.symmetry import symmetry_transforms
+from poselectr.synth.objects import builtin_objects
 
 
 def test_counts_identity_first_and_rotations():

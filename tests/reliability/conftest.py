@@ -99,6 +99,8 @@ def check_left_on_disk(out: Path) -> dict | None:
     from poselectr.checkpoint import load_checkpoint
 
     last = None
+    if not out.exists():  # killed before the run made its folder (a slow start): nothing to check
+        return None
     if (out / "last.pt").exists():
         last = load_checkpoint(out / "last.pt")  # raises on a partial file
     if (out / "best.pt").exists():

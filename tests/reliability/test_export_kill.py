@@ -51,15 +51,15 @@ def test_killed_export_leaves_no_partial_file(rel, reference_run, small_bop, tmp
 def test_exported_files_get_the_usual_permissions(tmp_path):
     """Atomic writes go through a private temporary file (mode 0600); the model must come out
     readable as any other file the user writes, or a service account cannot load it."""
-    from export.onnx_export import write_model_atomic
-    from poselectr.checkpoint import save_checkpoint
-
     import onnx
+
+    from poselectr.checkpoint import save_checkpoint
+    from runtime.model_file import write_model
 
     plain = tmp_path / "plain"
     plain.write_bytes(b"")
     usual = stat.S_IMODE(os.stat(plain).st_mode)
-    write_model_atomic(onnx.ModelProto(), tmp_path / "m.onnx")
+    write_model(onnx.ModelProto(), tmp_path / "m.onnx")
     save_checkpoint(tmp_path / "c.pt", {"x": 1})
     for name in ("m.onnx", "c.pt"):
         assert stat.S_IMODE(os.stat(tmp_path / name).st_mode) == usual, name

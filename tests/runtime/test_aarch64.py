@@ -34,8 +34,8 @@ def arm_python() -> Path:
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory) -> Path:
     """6 held-out 640x480 images of the built-ins, 3 objects each (a seed no training used)."""
-    from poselectr.data.objects import builtin_objects
-    from poselectr.data.synth import SplitSpec, SynthConfig, generate
+    from poselectr.synth.generate import SplitSpec, SynthConfig, generate
+    from poselectr.synth.objects import builtin_objects
 
     root = tmp_path_factory.mktemp("arm_scenes")
     generate(root, builtin_objects(), SynthConfig(splits=(SplitSpec("test", 6, 3),), images_per_scene=6,
@@ -62,7 +62,7 @@ def _run(python: list[str], model: Path, frames: Path, boxes: Path, camera: Path
 
 def _pose_gaps(a: list[dict], b: list[dict]) -> tuple[float, float]:
     """Largest translation [mm] and rotation [deg] difference between two runs' poses."""
-    from poselectr.metrics import rotation_error_deg
+    from runtime.metrics import rotation_error_deg
 
     dt, dr = 0.0, 0.0
     for fa, fb in zip(a, b, strict=True):
@@ -98,16 +98,15 @@ def test_fp32_kernels_on_aarch64_equal_the_hosts(arm_python, scenes, models):
     """Same crops in, the same poses out to 0.01 mm / 0.01 deg: float arithmetic on both CPUs.
     (Float kernels run ~15 s a crop under qemu: three crops.)"""
     from export.emulated import emulated_outputs
-    from poselectr.commands.common import eval_dataset
-    from poselectr.metrics import rotation_error_deg
-    from poselectr.train import iterate
+    from poselectr.evaluate import evaluation_set
     from runtime.geometry import decode_pose
+    from runtime.metrics import rotation_error_deg
     from runtime.session import PoseSession
 
     sess = PoseSession(models["fp32"], threads=1)
     meta = sess.metadata
-    ds = eval_dataset(scenes, "test", [o.obj_id for o in meta.objects], meta.input_size, meta.translation)
-    (b,) = list(iterate(ds, 3, limit=3))
+    crops = evaluation_set(scenes, "test", meta.objects, meta.input_size, meta.translation, meta.rotation)
+    (b,) = list(crops.batches(3, limit=3))
     arm, facts = emulated_outputs(models["fp32"], b["image"], b["obj_index"])
     assert facts["machine"] == "aarch64"
     poses = [decode_pose(out, b["K"], b["box"], meta.translation, meta.rotation)

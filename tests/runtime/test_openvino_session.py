@@ -22,8 +22,8 @@ ASSETS = Path(__file__).resolve().parents[2] / "poselectr" / "assets"
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory) -> dict[str, Path]:
     """The shipped checkpoint exported to fp32 and int8 (default quantization), with its crops."""
-    from poselectr.data.objects import builtin_objects
-    from poselectr.data.synth import SplitSpec, SynthConfig, generate
+    from poselectr.synth.generate import SplitSpec, SynthConfig, generate
+    from poselectr.synth.objects import builtin_objects
 
     root = tmp_path_factory.mktemp("ov")
     data = root / "scenes"
@@ -49,14 +49,13 @@ def _child(code: str, **paths: Path) -> dict:
 
 
 CROPS = """
-from poselectr.commands.common import eval_dataset
-from poselectr.train import iterate
+from poselectr.evaluate import evaluation_set
 from runtime.session import open_session
 
 def crops(data, session):
     m = session.metadata
-    ds = eval_dataset(data, "test", [o.obj_id for o in m.objects], m.input_size, m.translation)
-    (batch,) = list(iterate(ds, 64))
+    crops = evaluation_set(data, "test", m.objects, m.input_size, m.translation, m.rotation)
+    (batch,) = list(crops.batches(64))
     return batch["image"], batch["obj_index"]
 """
 
@@ -112,7 +111,8 @@ def test_run_and_eval_take_the_openvino_backend(exported, tmp_path):
         assert res.returncode == 0, res.stderr[-2000:]
         runs[backend] = json.loads((tmp_path / backend / "eval.json").read_text())["mean"]
     assert runs["openvino"]["n"] == runs["onnxruntime"]["n"]
-    assert abs(runs["openvino"]["add_or_adds"] - runs["onnxruntime"]["add_or_adds"]) <= 100 / runs["onnxruntime"]["n"] * 2
+    one_crop = 100 / runs["onnxruntime"]["n"]
+    assert abs(runs["openvino"]["add_or_adds"] - runs["onnxruntime"]["add_or_adds"]) <= 2 * one_crop
 
 
 def test_unknown_backend_is_refused():

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime import cli
+from runtime.commands import run as cli
 from runtime.errors import PoselectrError
 from runtime.geometry import encode_translation, square_box
 from runtime.intrinsics import CameraIntrinsics, save_opencv

@@ -3,20 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from runtime.intrinsics import (
-    CameraIntrinsics,
-    IntrinsicsError,
-    load_bop,
-    load_opencv,
-    load_ros_yaml,
-    save_opencv,
-    save_ros_yaml,
-)
+from runtime.intrinsics import CameraIntrinsics, IntrinsicsError, load_bop, load_opencv, save_opencv
+from runtime.ros_camera import load_ros_yaml, save_ros_yaml
 
 K = np.array([[612.345678901, 0.0, 321.5], [0.0, 610.25, 238.75], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.21, 0.083, 0.0011, -0.0007, -0.012])
@@ -167,6 +161,63 @@ def test_ros_refuses_fisheye_and_garbage(tmp_path):
     path.write_text("image_width: 640\nimage_height: 480\n")
     with pytest.raises(IntrinsicsError, match="missing 'camera_matrix'"):
         load_ros_yaml(path)
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("image_width: 640\nimage_height: 480\ncamera_matrix:\n\trows: 3\n",
+         r"fish.yaml:4: .*Tabs"),
+        ("image_width: 640\ncamera_matrix:\n  rows: 3\n  data: [1, 2,\n    3\nw: 1\n",
+         r"fish.yaml:4: unterminated list for 'data'"),
+        ("- 640\n- 480\n", "top level is not a mapping"),
+        ("just some words\n", r"fish.yaml:1: "),
+        (ROS_TEXT.replace("  cols: 3\n  data: [612", "  cols: 3\n  dat: [612"), "missing 'data'"),
+        (ROS_TEXT.replace("  data: [612.345678901", "  data: [fx"), "malformed camera_matrix"),
+        (ROS_TEXT.replace("    - 0.083\n", "    - k2\n"), "malformed distortion_coefficients"),
+        (ROS_TEXT.replace("image_width: 640", "image_width: wide"),
+         "image_width/image_height must be numbers"),
+    ],
+)
+def test_ros_errors_are_one_line_and_say_what_to_fix(tmp_path, text, match):
+    path = tmp_path / "fish.yaml"
+    path.write_text(text)
+    with pytest.raises(IntrinsicsError, match=match) as info:
+        load_ros_yaml(path)
+    assert "\n" not in str(info.value) and str(path) in str(info.value)
+
+
+OST = Path(__file__).with_name("camera_calibration_ost.yaml")
+
+
+def test_ros_file_as_camera_calibration_writes_it(tmp_path):
+    c = CameraIntrinsics.load(OST)  # no %YAML directive: detected as ROS, read by cv2.FileStorage
+    assert c.size == (640, 480)
+    np.testing.assert_array_equal(c.K, [[612.345679, 0, 321.5], [0, 610.25, 238.75], [0, 0, 1]])
+    np.testing.assert_array_equal(c.dist, DIST)
+    text = OST.read_text()
+    # rational_polynomial: camera_calibration writes its 8 coefficients under "cols: 5"
+    eight = tmp_path / "rational.yaml"
+    eight.write_text(text.replace("plumb_bob", "rational_polynomial").replace(
+        "-0.012000]", "-0.012000, 0.100000, 0.020000, 0.003000]"))
+    np.testing.assert_array_equal(load_ros_yaml(eight).dist, [*DIST, 0.1, 0.02, 0.003])
+    # Windows line ends, a %YAML directive, and a camera1394 GUID name (digits first, unquoted)
+    for variant in (text.replace("\n", "\r\n"), "%YAML:1.0\n" + text,
+                    text.replace("narrow_stereo", "00b09d0100990bb2  # the camera's GUID")):
+        path = tmp_path / "variant.yaml"
+        path.write_bytes(variant.encode())
+        assert load_ros_yaml(path) == c
+
+
+def test_ros_yaml_written_by_pyyaml(tmp_path, cam):
+    # yaml.safe_dump's block style: sorted keys, lists at their key's own indentation
+    lines = ["camera_matrix:", "  cols: 3", "  data:", *(f"  - {v!r}" for v in K.ravel().tolist()),
+             "  rows: 3", "camera_name: head_camera", "distortion_coefficients:", "  cols: 5", "  data:",
+             *(f"  - {v!r}" for v in DIST.tolist()), "  rows: 1", "distortion_model: plumb_bob",
+             "image_height: 480", "image_width: 640"]
+    path = tmp_path / "pyyaml.yaml"
+    path.write_text("\n".join(lines) + "\n")
+    assert load_ros_yaml(path) == cam
 
 
 def test_bop_scene_camera(tmp_path):

@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 
 from runtime.geometry import encode_translation, square_box
-from runtime.intrinsics import CameraIntrinsics, save_ros_yaml
+from runtime.intrinsics import CameraIntrinsics
+from runtime.ros_camera import save_ros_yaml
 
 REPO = Path(__file__).resolve().parents[2]
 BLOCKED = ["torch", "torchvision", "onnx", "onnxsim", "trimesh", "rerun", "yaml",
-           "poselectr", "export", "viz", "calibration", "benchmarks"]
+           "poselectr", "export", "viz", "calibration", "bench", "benchmarks"]
 ALLOWED_THIRD_PARTY = {"numpy", "cv2", "onnxruntime", "runtime"}
 
 SCRIPT = r"""
@@ -38,7 +39,7 @@ from runtime.intrinsics import CameraIntrinsics
 from runtime.pipeline import PosePipeline
 from runtime.session import PoseSession
 from runtime.sources import open_source
-from runtime import cli
+from runtime.commands import run as cli
 
 model, folder, out = sys.argv[1:4]
 session = PoseSession(model)
@@ -95,8 +96,12 @@ def test_runtime_runs_without_torch_onnx_trimesh_rerun(tmp_path, helpers):
 
 
 # The one optional engine: imported inside OpenVinoSession only, which open_session loads lazily,
-# so the base install (numpy, OpenCV, ONNX Runtime) never needs it.
-OPTIONAL_BACKENDS = {"openvino_session.py": ("openvino",)}
+# so the base install (numpy, OpenCV, ONNX Runtime) never needs it. scipy: imported inside
+# metrics.add_s for its k-d tree, which falls back to an exact numpy search without it.
+# onnx: model_file reads metadata through it when installed (export machines), else through
+# an onnxruntime session.
+OPTIONAL_BACKENDS = {"openvino_session.py": ("openvino",), "metrics.py": ("scipy",),
+                     "model_file.py": ("onnx",)}
 
 
 def _imports(path: Path) -> list[tuple[str, int]]:
@@ -111,7 +116,7 @@ def _imports(path: Path) -> list[tuple[str, int]]:
 
 
 def test_runtime_imports_only_device_dependencies():
-    files = sorted((REPO / "runtime").glob("*.py"))
+    files = sorted((REPO / "runtime").rglob("*.py"))
     assert len(files) >= 9
     bad = []
     for f in files:
@@ -121,16 +126,16 @@ def test_runtime_imports_only_device_dependencies():
             if module not in ALLOWED_THIRD_PARTY and module not in OPTIONAL_BACKENDS.get(f.name, ()):
                 bad.append(f"{f.name}:{line} imports {module}")
     assert bad == [], "runtime/ must only use numpy, cv2, onnxruntime and the standard library"
-    # viz is reached only through importlib, inside cli.run, for --rerun/--show/--save-video
-    cli_text = (REPO / "runtime" / "cli.py").read_text()
+    # viz is reached only through importlib, inside run.run, for --rerun/--show/--save-video
+    cli_text = (REPO / "runtime" / "commands" / "run.py").read_text()
     assert '_import_viz("viz.rerun_log"' in cli_text and '_import_viz("viz.overlay"' in cli_text
 
 
 def test_cli_module_import_is_light():
-    # `poselectr --help` imports every subcommand's module: runtime.cli must not pull in
+    # `poselectr --help` imports every subcommand's module: runtime.commands.run must not pull in
     # numpy, opencv or onnxruntime at import time
     proc = subprocess.run(
-        [sys.executable, "-c", "import sys, runtime.cli; "
+        [sys.executable, "-c", "import sys, runtime.commands.run; "
          "print(sorted(m for m in ('numpy', 'cv2', 'onnxruntime') if m in sys.modules))"],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import cv2
@@ -219,6 +220,25 @@ def test_corner_add() -> None:
     assert corner_add(DUCK, Rz, t, R, t) == pytest.approx(0.0, abs=1e-12)
     asym = ObjectInfo(1, "x", 0.1, False, DUCK.bbox_min, DUCK.bbox_size)
     assert corner_add(asym, Rz, t, R, t) > 0.03
+
+
+@pytest.mark.parametrize("scipy", [True, False])
+def test_corner_add_is_add_and_add_s_on_the_box_corners(monkeypatch, scipy: bool) -> None:
+    # the shared metric on the corners, with scipy's k-d tree and without it (a viz-only install)
+    if not scipy:
+        monkeypatch.setitem(sys.modules, "scipy.spatial", None)
+    rng = np.random.default_rng(0)
+    for obj in (CAN, DUCK):
+        c = np.array(obj.corners())
+        for _ in range(20):
+            R, R_gt = _rot(*rng.normal(size=3)), _rot(*rng.normal(size=3) * 0.2)
+            t, t_gt = rng.normal(size=3) * 0.01 + [0, 0, 0.5], np.array([0.0, 0.0, 0.5])
+            est, gt = c @ R.T + t, c @ R_gt.T + t_gt
+            if obj.symmetric:  # ADD-S: each ground-truth corner to its nearest estimated corner
+                want = np.linalg.norm(gt[:, None] - est[None], axis=2).min(axis=1).mean()
+            else:
+                want = np.linalg.norm(est - gt, axis=1).mean()
+            assert corner_add(obj, R, t, R_gt, t_gt) == pytest.approx(want, rel=1e-12, abs=1e-15)
 
 
 def test_modes_and_errors(tmp_path: Path) -> None:

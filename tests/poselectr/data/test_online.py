@@ -9,11 +9,11 @@ import torch
 
 from poselectr.data import online
 from poselectr.data.dataset import denormalize
-from poselectr.data.objects import builtin_objects
+from poselectr.synth.objects import builtin_objects
 from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
-from poselectr.data.render import Light, Placement
-from poselectr.data.scenes import SceneParams
-from poselectr.data.synth import scaled_linemod_k
+from poselectr.synth.render import Light, Placement
+from poselectr.synth.scenes import SceneParams
+from poselectr.synth.generate import scaled_linemod_k
 from runtime.geometry import decode_translation, encode_rotation, square_box
 from runtime.metadata import ModelMetadata, ObjectInfo
 from runtime.preprocess import Preprocessor, crop

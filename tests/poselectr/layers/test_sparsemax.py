@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from poselectr.layers import sparsemax
-from poselectr.layers.sparsemax import fixed_point_steps, sparsemax_fixed_point
 from poselectr.layers.attention import SpatialSelfAttention
+from poselectr.layers.sparsemax import fixed_point_steps, sparsemax_fixed_point
 
 
 def simplex_projection(v: np.ndarray) -> np.ndarray:

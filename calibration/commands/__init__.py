@@ -1,0 +1,1 @@
+"""Command modules of camera calibration: `calibrate`."""

@@ -1,0 +1,1 @@
+"""Command modules of the export stage: `export` and `parity`."""

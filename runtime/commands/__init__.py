@@ -1,0 +1,1 @@
+"""Command modules of the torch-free runtime: `run`."""
