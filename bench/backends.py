@@ -55,13 +55,10 @@ def make_predictor(backend: str, model, path: Path, threads: int):
     if backend == "torch-fp32":
         import torch
 
+        from poselectr.evaluate import torch_predictor
+
         torch.set_num_threads(threads)
-
-        def torch_predict(images, obj_index):
-            with torch.inference_mode():
-                return model(torch.from_numpy(images), torch.from_numpy(obj_index)).numpy()
-
-        return torch_predict
+        return torch_predictor(model)
     if backend.startswith("ort"):
         from runtime.session import PoseSession
 

@@ -38,14 +38,14 @@ def random_crops(meta, n: int, seed: int = 0):
     return Normalizer(meta)(crops)
 
 
-def evaluation_set(data: str, cfg, meta, split: str = "test", limit: int | None = None,
+def held_out_batches(data: str, cfg, meta, split: str = "test", limit: int | None = None,
                    batch_size: int = 64):
     """(batches_fn, points) over the crops `poselectr eval` scores (`poselectr.evaluate.
     evaluation_set`: ground-truth boxes, no jitter, a seeded subset when `limit`): batches_fn()
     yields dicts with image (B,3,S,S), obj_index, obj_id, K, box, R, t, scene_id, im_id; points
     maps obj_id -> (m, 3) model points [m]."""
-    from poselectr.evaluate import evaluation_set as crops_of
+    from poselectr.evaluate import evaluation_set
 
-    crops = crops_of(Path(data), split, meta.objects, cfg.model.input_size, cfg.model.translation,
-                     cfg.model.rotation, limit or 0)
+    crops = evaluation_set(Path(data), split, meta.objects, cfg.model.input_size, cfg.model.translation,
+                     cfg.model.rotation, limit=limit or 0)
     return (lambda: crops.batches(batch_size)), crops.points

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.backends import available_backends, backend_spec, make_predictor, model_file, unavailable_reason
-from bench.inputs import evaluation_set, metadata_from_checkpoint, random_crops
+from bench.inputs import held_out_batches, metadata_from_checkpoint, random_crops
 from bench.machine import compiled_peak_probe, machine_info
 from bench.macs import count_model_macs, efficiency_table, graph_block_macs, mac_breakdown
 from bench.report import SCHEMA, _json_default, markdown, targets
@@ -143,7 +143,7 @@ class Bench:
         if a.data:
             images, index = [], []
             # calibrate on another split than the one scored, as a deployment would
-            batches, _ = evaluation_set(a.data, self.cfg, self.meta, a.calib_split, n)
+            batches, _ = held_out_batches(a.data, self.cfg, self.meta, a.calib_split, n)
             for b in batches():
                 images.append(np.asarray(b["image"], np.float32))
                 index.append(np.asarray(b["obj_index"], np.int64))
@@ -221,7 +221,7 @@ class Bench:
         from poselectr.evaluate import predict, score
 
         a = self.args
-        batches, points = evaluation_set(a.data, self.cfg, self.meta, a.split, a.data_limit or None)
+        batches, points = held_out_batches(a.data, self.cfg, self.meta, a.split, a.data_limit or None)
         out = {}
         for backend in backends:
             predictor = make_predictor(backend, self.model, model_file(backend, files), max(a.threads))

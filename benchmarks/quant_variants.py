@@ -138,13 +138,13 @@ def add_scorer(a, meta):
     """path -> mean ADD(-S) 0.1d [%] of that ONNX model on --data (the runtime session)."""
     from types import SimpleNamespace
 
-    from bench.inputs import evaluation_set
+    from bench.inputs import held_out_batches
     from poselectr.config import ModelConfig
     from poselectr.evaluate import predict, score
     from runtime.session import PoseSession
 
     cfg = SimpleNamespace(model=ModelConfig(**meta.model_config))
-    batches, points = evaluation_set(a.data, cfg, meta, a.split, a.data_limit or None)
+    batches, points = held_out_batches(a.data, cfg, meta, a.split, a.data_limit or None)
 
     def scorer(path: Path) -> float:
         records = predict(PoseSession(path, threads=a.threads).infer, batches(), meta.translation,
@@ -157,7 +157,7 @@ def add_scorer(a, meta):
 def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
-    from bench.inputs import evaluation_set, random_crops
+    from bench.inputs import held_out_batches, random_crops
     from bench.stats import latency_stats, paired_ratio
     from bench.workers import Worker, interleave
     from benchmarks import profile_int8
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         from poselectr.config import ModelConfig
 
         cfg = SimpleNamespace(model=ModelConfig(**meta.model_config))
-        batches, _ = evaluation_set(a.calib_data, cfg, meta, a.calib_split, a.calib_count)
+        batches, _ = held_out_batches(a.calib_data, cfg, meta, a.calib_split, a.calib_count)
         got = list(batches())
         images = np.concatenate([np.asarray(b["image"], np.float32) for b in got])
         idx = np.concatenate([np.asarray(b["obj_index"], np.int64) for b in got])

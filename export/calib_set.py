@@ -32,6 +32,7 @@ import numpy as np
 
 from runtime.errors import PoselectrError
 from runtime.metadata import ModelMetadata
+from runtime.model_file import COLOURS
 
 IMAGES_FILE = "images.npy"
 OBJ_INDEX_FILE = "obj_index.npy"
@@ -151,7 +152,7 @@ def write_calibration_set(
     size = int(input_size)
     if size <= 0:
         raise CalibrationSetError(f"input size must be positive, got {input_size}")
-    if colour not in ("RGB", "BGR"):
+    if colour not in COLOURS:
         raise CalibrationSetError(f"colour must be RGB or BGR, got {colour!r}")
     if len(mean) != 3 or len(std) != 3 or not all(s > 0 for s in std):
         raise CalibrationSetError(f"mean and std must be 3 values with std > 0, got {mean}, {std}")

@@ -16,7 +16,7 @@ import torch
 from poselectr.config import Config, ConfigError
 from runtime.errors import PoselectrError
 from runtime.metadata import ModelMetadata
-from runtime.model_file import atomic_write_bytes  # noqa: F401  (re-exported: the trainer's writer)
+from runtime.model_file import atomic_write_bytes
 
 FORMAT = "poselectr-checkpoint-1"
 

@@ -81,7 +81,7 @@ class EvaluationSet:
 
 
 def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], input_size: int,
-                   translation: str, rotation: str = "egocentric", limit: int = 0, seed: int = 0,
+                   translation: str, rotation: str, *, limit: int = 0, seed: int = 0,
                    targets: str | Path | None = None, detections: str | Path | None = None,
                    n_points: int = 1000) -> EvaluationSet:
     """The crops of a split of the BOP root `data` for a model of `objects`.

@@ -98,7 +98,8 @@ def auc(errors: Sequence[float] | np.ndarray, max_threshold: float = 0.1, steps:
         return float("nan")
     thresholds = np.linspace(0.0, max_threshold, steps + 1)
     acc = np.searchsorted(e, thresholds, side="right") / e.size
-    return float(np.trapezoid(acc, thresholds) / max_threshold)
+    trapezoid = getattr(np, "trapezoid", None) or np.trapz  # noqa: NPY201  (numpy < 2: the device floor is 1.24)
+    return float(trapezoid(acc, thresholds) / max_threshold)
 
 
 def write_bop_csv(path: str | Path, rows: Iterable[dict]) -> None:

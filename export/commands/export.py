@@ -181,7 +181,7 @@ def _onnx_records(root: Path, split: str, samples: int):
         meta = sess.metadata
         if "crops" not in cache:
             cache["crops"] = evaluation_set(root, split, meta.objects, meta.input_size,
-                                            meta.translation, meta.rotation, samples)
+                                            meta.translation, meta.rotation, limit=samples)
             cache["points"] = cache["crops"].points
         return cache["crops"].predict(sess.infer), meta
 

@@ -65,7 +65,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
                                  f"predicts {cfg.model.rotation} ones; re-export it from the checkpoint")
         backends[name] = sess.infer
     m = cfg.model
-    crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit,
+    crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
                            targets=targets, detections=detections)
     return run_parity(backends, lambda: crops.batches(batch_size), m.translation, list(objects),
                       crops.points, gates, m.rotation)
@@ -99,7 +99,7 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in meta.objects]:
             raise PoselectrError(f"{path} was exported for other objects than {models[0]}")
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
-                           limit, targets=targets, detections=detections)
+                           limit=limit, targets=targets, detections=detections)
     host = platform.machine()
     report: dict = {"target": target, "machines": {"host": host}, "onnxruntime": {"host": onnxruntime.__version__},
                     "models": {}, "passed": True, "n": len(crops), "emulated_seconds": {}}

@@ -37,7 +37,7 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
     objects = objects_from_checkpoint(ckpt)
     m = cfg.model
-    crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit,
+    crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
                            targets=targets, detections=detections)
     summary, records = crops.evaluate(torch_predictor(model), batch_size, k)
     return summary, records, objects, f"{cfg.preset}/{cfg.variant}"
@@ -54,7 +54,7 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
     sess = open_session(path, backend, threads=threads)
     meta = sess.metadata
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
-                           limit, targets=targets, detections=detections)
+                           limit=limit, targets=targets, detections=detections)
     summary, records = crops.evaluate(sess.infer, batch_size, k)
     return summary, records, meta.objects, f"{Path(path).name} ({backend})"
 

@@ -16,10 +16,11 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -172,7 +173,8 @@ class BopReader:
         self.root = Path(root)
         self.last_skipped: dict[str, int] = {}  # reason -> count of the last instances() call
         if not self.root.is_dir():
-            raise PoselectrError(f"dataset root {self.root} does not exist; pass the folder holding models/ and the splits")
+            raise PoselectrError(f"dataset root {self.root} does not exist; pass the folder holding models/ "
+                                 "and the splits")
         self.models_path = self.root / models_dir
         info_path = self.models_path / "models_info.json"
         raw = _int_keys(load_json(info_path, "the object list with diameters and symmetries"), info_path)
@@ -242,7 +244,8 @@ class BopReader:
 
     def _check_obj(self, obj_id: int) -> None:
         if obj_id not in self.objects:
-            raise PoselectrError(f"object {obj_id} is not in {self.models_path / 'models_info.json'} (ids: {self.obj_ids})")
+            raise PoselectrError(f"object {obj_id} is not in {self.models_path / 'models_info.json'} "
+                                 f"(ids: {self.obj_ids})")
 
     # ------------------------------------------------------------------------------ splits
 
@@ -292,7 +295,8 @@ class BopReader:
             out.extend(items)
         if skipped:
             detail = ", ".join(f"{v} {k}" for k, v in sorted(skipped.items()))
-            log.warning("%s/%s: skipped %d of %d instances (%s)", self.root, split, sum(skipped.values()), total, detail)
+            log.warning("%s/%s: skipped %d of %d instances (%s)", self.root, split, sum(skipped.values()), total,
+                        detail)
         self.last_skipped = skipped
         return out
 
@@ -350,7 +354,8 @@ class BopReader:
                     f"scripts/calc_gt_info.py, or rerun poselectr synth)"
                 )
             if im_id not in cam_all:
-                raise PoselectrError(f"{cam_path} has no camera for image {im_id} listed in {gt_path}; regenerate the scene")
+                raise PoselectrError(f"{cam_path} has no camera for image {im_id} listed in {gt_path}; "
+                                     "regenerate the scene")
             try:
                 K = np.asarray(cam_all[im_id]["cam_K"], dtype=np.float64).reshape(3, 3)
             except (KeyError, ValueError, TypeError) as e:
@@ -461,7 +466,8 @@ def load_detections(path: str | Path) -> dict[tuple[int, int], list[Detection]]:
     for i, d in enumerate(raw):
         try:
             key = (int(d["scene_id"]), int(d["image_id"]))
-            det = Detection(int(d["category_id"]), np.asarray(d["bbox"], dtype=np.float64).reshape(4), float(d["score"]))
+            det = Detection(int(d["category_id"]), np.asarray(d["bbox"], dtype=np.float64).reshape(4),
+                            float(d["score"]))
         except (KeyError, ValueError, TypeError) as e:
             raise PoselectrError(
                 f"{path}: detection {i} needs scene_id, image_id, category_id, bbox [x, y, w, h], score ({e})"

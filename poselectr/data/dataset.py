@@ -131,7 +131,8 @@ class PoseCropDataset(torch.utils.data.Dataset):
         missing = [o for o in (obj_ids or []) if o not in self._index]
         if missing:
             raise PoselectrError(f"objects {missing} are not in the object list {self.obj_ids}")
-        instances = self.reader.instances(split, min_visib=min_visib, targets=targets, obj_ids=obj_ids, scene_ids=scene_ids)
+        instances = self.reader.instances(split, min_visib=min_visib, targets=targets, obj_ids=obj_ids,
+                                          scene_ids=scene_ids)
         instances = [i for i in instances if i.obj_id in self._index]
         self.skipped = dict(self.reader.last_skipped)
         self.det_boxes: list[Detection | None] = [None] * len(instances)

@@ -8,8 +8,8 @@ training crop, cut by the runtime's own `crop` around the visible box: the pixel
 resampling are those of the test split and of the deployed runtime, only never written to disk.
 Rendering costs per triangle far more than per pixel on llvmpipe, so a window around one object
 costs nearly what the frame costs; one frame for all its objects is the cheap way. Backgrounds
-come from a pool (procedural, or photos where the scene distribution asks) redrawn every epoch (each costs 8 ms once per ~100
-frames instead of once per frame), flipped at random.
+come from a pool (procedural, or photos where the scene distribution asks) redrawn every epoch
+(each costs 8 ms once per ~100 frames instead of once per frame), flipped at random.
 
 Items are seeded: item i is object i % k of scene i // k (with `crops_per_object` c: object
 (i // c) % k of scene i // (k c)), and scene s of epoch e is drawn from
@@ -28,9 +28,9 @@ import torch
 
 from poselectr.data.augment import ColorAugment
 from poselectr.data.dataset import IMAGENET_MEAN, IMAGENET_STD
+from poselectr.synth.generate import isolated_inside
 from poselectr.synth.objects import ObjectModel, builtin_objects, load_user_mesh, occluder_shapes
 from poselectr.synth.scenes import SceneParams, sample_scene, scene_background, sensor_effects
-from poselectr.synth.generate import isolated_inside
 from runtime.errors import PoselectrError
 from runtime.geometry import TRANSLATION_MODES, encode_rotation, encode_translation, square_box
 from runtime.preprocess import crop as runtime_crop

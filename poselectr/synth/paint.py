@@ -1,6 +1,7 @@
 """The built-in objects' vertex paint: smooth-noise colours and the markings that make each
-shape's pose readable (a block's faces, a mug's handle side, a ring's notch). Each painter takes
-vertex positions p (N, 3) [m] and normals n (N, 3) and returns colours (N, 3) in [0, 1].
+shape's pose readable (a block's faces, a mug's handle side, a ring's unequal colour sectors).
+Each painter takes vertex positions p (N, 3) [m] and normals n (N, 3) and returns vertex colours
+(N, 3) uint8 (`finish`).
 """
 
 from __future__ import annotations
@@ -139,6 +140,3 @@ def dumbbell(p: np.ndarray, n: np.ndarray) -> np.ndarray:
     rgb[(x < -0.05) & (y > 0.012)] = _hex("#f8f9fa")
     rgb[(np.abs(x) < 0.03) & (z > 0.005)] = _hex("#ffd60a")
     return finish(rgb)
-
-
-# ----------------------------------------------------------------------------------- shapes

@@ -175,7 +175,7 @@ def test_bad_arguments_are_named(tiny_checkpoint, tmp_path, capsys):
 
 
 def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint, tmp_path, monkeypatch):
-    """--data goes through evaluation_set (bench/inputs.py, the dataset module's one entry point,
+    """--data goes through held_out_batches (bench/inputs.py, the dataset module's one entry point,
     called by bench.runner); here it is replaced by a generated held-out set whose ground truth
     is the pose the untrained network's output bias decodes to, for half the crops, and a pose
     0.5 m away for the rest."""
@@ -204,7 +204,7 @@ def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint
         calls.append((data, split, limit))
         return (lambda: iter([batch])), points
 
-    monkeypatch.setattr(runner, "evaluation_set", fake_set)
+    monkeypatch.setattr(runner, "held_out_batches", fake_set)
     rc = main(["bench", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path), "--data", "DATA",
                "--data-limit", "8", "--backends", "torch-fp32,ort-fp32,ort-int8", "--threads", "1",
                "--batch", "1", "--runs", "2", "--rounds", "1", "--warmup", "1", "--max-seconds", "0.3",

@@ -59,7 +59,8 @@ def test_malformed_json_is_an_error(copy_root: Path) -> None:
 def test_gt_and_gt_info_disagreeing_is_an_error(copy_root: Path) -> None:
     path = copy_root / "train" / "000000" / "scene_gt_info.json"
     _edit_json(path, lambda d: {**d, "1": d["1"][:1]})
-    with pytest.raises(PoselectrError, match=r"scene_gt_info\.json has 1 records for image 1 but .*scene_gt\.json has 2"):
+    with pytest.raises(PoselectrError,
+                       match=r"scene_gt_info\.json has 1 records for image 1 but .*scene_gt\.json has 2"):
         BopReader(copy_root).instances("train")
 
 
@@ -112,7 +113,8 @@ def test_targets_select_instances(copy_root: Path) -> None:
     all_test = reader.instances("test", min_visib=0.0)
     first = all_test[0]
     tpath = copy_root / "my_targets.json"
-    tpath.write_text(json.dumps([{"scene_id": first.scene_id, "im_id": first.im_id, "obj_id": first.obj_id, "inst_count": 1}]))
+    tpath.write_text(json.dumps([{"scene_id": first.scene_id, "im_id": first.im_id, "obj_id": first.obj_id,
+                                  "inst_count": 1}]))
     sel = reader.instances("test", min_visib=0.0, targets=tpath)
     assert [(i.scene_id, i.im_id, i.obj_id) for i in sel] == [(first.scene_id, first.im_id, first.obj_id)]
     assert reader.last_skipped["not in targets"] == len(all_test) - 1

@@ -4,16 +4,15 @@ image, seeded items, and the trainer reading them."""
 import json
 
 import numpy as np
-import pytest
 import torch
 
 from poselectr.data import online
 from poselectr.data.dataset import denormalize
-from poselectr.synth.objects import builtin_objects
 from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
+from poselectr.synth.generate import scaled_linemod_k
+from poselectr.synth.objects import builtin_objects
 from poselectr.synth.render import Light, Placement
 from poselectr.synth.scenes import SceneParams
-from poselectr.synth.generate import scaled_linemod_k
 from runtime.geometry import decode_translation, encode_rotation, square_box
 from runtime.metadata import ModelMetadata, ObjectInfo
 from runtime.preprocess import Preprocessor, crop
@@ -61,7 +60,8 @@ def test_labels_match_the_image(monkeypatch):
         np.testing.assert_allclose(decode_translation(code, K, box, "site"), t, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(item["target"].numpy()[:9], encode_rotation(R, t).ravel(), atol=1e-5)
         # Re-render the labelled pose alone and cut the same box out of it.
-        mask, (ox, oy) = ds._renderer.full_mask(K, Placement(int(item["obj_index"]), R.astype(np.float64), t.astype(np.float64)))
+        placement = Placement(int(item["obj_index"]), R.astype(np.float64), t.astype(np.float64))
+        mask, (ox, oy) = ds._renderer.full_mask(K, placement)
         full = np.zeros((240, 320), np.uint8)
         h, w = mask.shape
         x0, y0 = max(ox, 0), max(oy, 0)

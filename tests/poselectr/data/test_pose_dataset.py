@@ -129,7 +129,8 @@ def test_detections_drive_the_crops(tmp_path: Path, tiny_root: Path) -> None:
     x, y, w, h = (float(v) for v in ref.instances[0].bbox_visib)
     assert item["box"].numpy() == pytest.approx([x + 2 + w / 2, y - 1 + h / 2, 1.2 * max(w, h)], abs=1e-4)
     assert float(item["score"]) == pytest.approx(0.8)
-    t = decode_translation(item["target"][9:].double().numpy(), item["K"].double().numpy(), item["box"].double().numpy())
+    t = decode_translation(item["target"][9:].double().numpy(), item["K"].double().numpy(),
+                           item["box"].double().numpy())
     assert np.allclose(t, item["t"].double().numpy(), atol=1e-5)
 
 
