@@ -37,9 +37,11 @@ def targets(report: dict) -> list[dict]:
         TARGETS["int8_vs_torch"], "<=", p10_ratio(i8, tf))
     add("ort-int8 / ort-fp32 latency (paired p50)", i8 and of and i8["ratio_vs_ort_fp32"],
         TARGETS["int8_vs_ort_fp32"], "<=", p10_ratio(i8, of))
-    e2e = [e for e in report["e2e"]
-           if e["backend"] == "ort-int8" and e["threads"] == threads and e["undistort"]]
-    add("end-to-end FPS (ort-int8, undistortion, 1 box)", e2e[0]["fps"] if e2e else None,
+    e2e = sorted((e for e in report["e2e"]
+                  if e["backend"] == "ort-int8" and e["threads"] == threads and e["undistort"]),
+                 key=lambda e: not e.get("tracked"))  # the tracked row when there is one
+    label = "tracking, " if e2e and e2e[0].get("tracked") else ""
+    add(f"end-to-end FPS (ort-int8, undistortion, {label}1 object)", e2e[0]["fps"] if e2e else None,
         TARGETS["e2e_fps"], ">=", 1e3 / e2e[0]["frame_ms"]["p10"] if e2e else None)
     eff = [e for e in report["efficiency"]["rows"]
            if e["backend"] == "ort-int8" and e["threads"] == threads and e["batch"] == 1]
@@ -105,12 +107,13 @@ def markdown(rep: dict) -> str:
           "processes used while this row's group was measured.", ""]
     if rep["e2e"]:
         L += ["## End to end (runtime pipeline, synthetic 640x480 frames, one box)", "",
-              "| model | thr | undistort | FPS | frame p50 ms | frame p90 ms | preprocess ms "
+              "| model | thr | undistort | tracked | FPS | frame p50 ms | frame p90 ms | preprocess ms "
               "| inference ms | postprocess ms | frames | bg |",
-              "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for e in rep["e2e"]:
             s = e["stage_ms"] or {}
             L.append(f"| {e['backend']} | {e['threads']} | {'yes' if e['undistort'] else 'no'} "
+                     f"| {'yes' if e.get('tracked') else 'no'} "
                      f"| {e['fps']:.0f} | {e['frame_ms']['p50']:.2f} | {e['frame_ms']['p90']:.2f} "
                      f"| {_f(s.get('preprocess'), '{:.3f}')} | {_f(s.get('inference'), '{:.3f}')} "
                      f"| {_f(s.get('postprocess'), '{:.3f}')} | {e['frames']} | {_bg(e)} |")

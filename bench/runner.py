@@ -184,18 +184,19 @@ class Bench:
 
     def end_to_end(self, files: dict[str, Path]) -> list[dict]:
         a = self.args
-        plan = [(p, t, True) for p in ("int8", "fp32") for t in a.threads]
-        plan.append(("int8", max(a.threads), False))
-        workers = [Worker(f"e2e-ort-{p}-t{t}-{'undistort' if u else 'rectified'}",
+        plan = [(p, t, True, False) for p in ("int8", "fp32") for t in a.threads]
+        plan.append(("int8", max(a.threads), False, False))
+        plan.append(("int8", max(a.threads), True, True))  # tracking on, as `poselectr run` runs live
+        workers = [Worker(f"e2e-ort-{p}-t{t}-{'undistort' if u else 'rectified'}{'-tracked' if k else ''}",
                           {"setup": "pipeline", "path": str(files[p]), "threads": t, "undistort": u,
-                           "backend": f"ort-{p}"}, self.logs)
-                   for p, t, u in plan]
+                           "track": k, "backend": f"ort-{p}"}, self.logs)
+                   for p, t, u, k in plan]
         rows = []
         for w in self._run(workers, a.e2e_frames, warmup=max(a.warmup, 10)):
             lat = latency_stats(w.rounds)
             rows.append({
                 "backend": w.spec["backend"], "threads": w.spec["threads"],
-                "undistort": w.spec["undistort"], "frames": lat["runs"],
+                "undistort": w.spec["undistort"], "tracked": w.spec["track"], "frames": lat["runs"],
                 "fps": 1e3 / lat["mean"], "fps_p50": 1e3 / lat["p50"],
                 "frame_ms": {k: lat[k] for k in ("p10", "p50", "p90", "p99", "mean", "min")},
                 "stage_ms": w.final.get("stage_ms"), "frame": w.info.get("frame"),

@@ -106,13 +106,17 @@ def _setup_openvino(spec: dict):
 
 
 def _setup_pipeline(spec: dict):
-    """The runtime pipeline on synthetic 640x480 frames, one box, optionally undistorting."""
+    """The runtime pipeline on synthetic 640x480 frames, one box, optionally undistorting, and
+    optionally with the pose tracker in the loop (`spec["track"]`: each frame's box comes from
+    the last pose, as `poselectr run --track` does; on these noise frames a track may be dropped
+    and restarted from the box, which costs the same work)."""
     import cv2
     import numpy as np
 
     from runtime.intrinsics import CameraIntrinsics
     from runtime.pipeline import STAGES, PosePipeline
     from runtime.session import PoseSession
+    from runtime.tracking import PoseTracker
 
     info = {"rss_after_import_mb": _status_mb("VmRSS")}
     sess = PoseSession(spec["path"], threads=spec["threads"])
@@ -124,11 +128,18 @@ def _setup_pipeline(spec: dict):
     frames = [cv2.GaussianBlur(rng.integers(0, 256, (H, W, 3), dtype=np.uint8), (0, 0), 3.0)
               for _ in range(8)]
     boxes = [(sess.metadata.objects[0].obj_id, (240.0, 160.0, 160.0, 150.0))]
-    info["frame"] = f"{W}x{H} BGR uint8, one 160x150 box, {'undistorted' if spec['undistort'] else 'rectified'}"
+    tracker = PoseTracker(sess.metadata.objects) if spec.get("track") else None
+    info["frame"] = (f"{W}x{H} BGR uint8, one 160x150 box, {'undistorted' if spec['undistort'] else 'rectified'}"
+                     + (", tracked" if tracker else ""))
     state = {"i": 0, "timed": []}
 
     def warm():
-        pipe.process(frames[state["i"] % len(frames)], boxes)
+        frame = frames[state["i"] % len(frames)]
+        if tracker is None:
+            pipe.process(frame, boxes)
+        else:
+            poses = pipe.process(frame, tracker.boxes(boxes))
+            tracker.update(poses, pipe.last_K, W, H)
         state["i"] += 1
 
     def fn():

@@ -137,8 +137,12 @@ def test_paired_ratio_is_a_over_b_per_round():
 
 def test_end_to_end(report):
     rep, _ = report
-    e2e = {(e["backend"], e["threads"], e["undistort"]): e for e in rep["e2e"]}
-    assert set(e2e) == {("ort-int8", 1, True), ("ort-fp32", 1, True), ("ort-int8", 1, False)}
+    e2e = {(e["backend"], e["threads"], e["undistort"], e["tracked"]): e for e in rep["e2e"]}
+    assert set(e2e) == {("ort-int8", 1, True, False), ("ort-fp32", 1, True, False),
+                        ("ort-int8", 1, False, False), ("ort-int8", 1, True, True)}
+    assert e2e[("ort-int8", 1, True, True)]["frame"].endswith(", tracked")
+    target = next(t for t in rep["targets"] if t["target"].startswith("end-to-end FPS"))
+    assert "tracking" in target["target"] and target["value"] == e2e[("ort-int8", 1, True, True)]["fps"]
     for e in e2e.values():
         assert e["frames"] == 3 and _finite(e["fps"]) and e["fps"] > 0
         stages = e["stage_ms"]
