@@ -8,10 +8,14 @@ that depends on the object and how it is seen; each track measures the factor on
 pose, against the box that started it, and keeps every later box at the starting box's scale.
 
 A track is dropped (state ``lost``, with the reason) when its pose is invalid, when its box
-leaves the frame, or when the object jumps further than `TrackerConfig.max_jump` diameters in
-one frame; the next detection of that object restarts it. A single bad pose is not yet a lost
-object: up to `TrackerConfig.patience` frames in a row of invalid or jumping poses keep the last
-good box (state ``coasting``) before the track is dropped. One track per object id.
+leaves the frame, when the object jumps further than `TrackerConfig.max_jump` diameters in
+one frame, or when two tracks put their objects in the same place (`TrackerConfig.min_separation`):
+a track whose box slid onto another object follows that object from then on (the network, told
+"can", answers for what the crop shows), an identity swap no per-track check can see, but two
+rigid objects cannot overlap in space. The next detection of that object restarts it. A single
+bad pose is not yet a lost object: up to `TrackerConfig.patience` frames in a row of invalid or
+jumping poses keep the last good box (state ``coasting``) before the track is dropped. One track
+per object id.
 
 Pure numpy: no torch, no OpenCV.
 """
@@ -51,6 +55,11 @@ class TrackerConfig:
             44% for ``depth``). Either is kept at the starting box's scale.
         scale_range: bounds of the per-track factor (detector box side / the size above); a
             first pose whose box is off by more is not trusted to set it.
+        min_separation: drop one of two tracks whose 3D box centres [m] come closer than this
+            times the sum of the two objects' smallest half extents (solid objects touching sit
+            at least about that far apart; 0: no check). Of the two, the track that moved more
+            this frame (in diameters) is dropped, unless one has just been started by a
+            detection, which is then trusted over the other's pose.
     """
 
     velocity: bool = True
@@ -59,8 +68,11 @@ class TrackerConfig:
     patience: int = 2
     size: str = "depth"
     scale_range: tuple[float, float] = (0.2, 1.5)
+    min_separation: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.min_separation >= 0:
+            raise PoselectrError(f"min_separation is a factor >= 0 (0: no check), got {self.min_separation}")
         if not self.max_jump > 0:
             raise PoselectrError(f"max_jump must be positive (object diameters), got {self.max_jump}")
         if self.size not in ("depth", "pose"):
@@ -95,6 +107,8 @@ class Track:
     scale: float | None = None  # detector box / projected 3D box, measured on the first pose
     t: np.ndarray | None = field(default=None, repr=False)  # last translation [m]
     measured: np.ndarray | None = field(default=None, repr=False)  # last pose's (cx, cy, log side)
+    centre: np.ndarray | None = field(default=None, repr=False)  # last 3D box centre [m], camera frame
+    step: float = 0.0  # the last pose's move from the one before [diameters]
 
     @property
     def alive(self) -> bool:
@@ -111,6 +125,11 @@ def projected_box(obj: ObjectInfo, R: np.ndarray, t: np.ndarray, K: np.ndarray) 
     uv = project_points(np.asarray(obj.corners()), R, t, K)
     lo, hi = uv.min(axis=0), uv.max(axis=0)
     return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
+
+
+def _box_centre(obj: ObjectInfo) -> np.ndarray:
+    """(3,) centre [m] of the object's 3D box, model frame."""
+    return np.asarray(obj.bbox_min, dtype=np.float64) + 0.5 * np.asarray(obj.bbox_size, dtype=np.float64)
 
 
 def _centre_side(box: Sequence[float]) -> np.ndarray:
@@ -190,6 +209,7 @@ class PoseTracker:
         """
         cfg = self.config
         lost_before = {i for i, tr in self.tracks.items() if not tr.alive}
+        moved: list[Track] = []
         for pose in poses:
             tr = self.tracks.get(pose.obj_id)
             if tr is None or not tr.alive:
@@ -208,8 +228,7 @@ class PoseTracker:
                 continue
             cs = _centre_side(proj)
             if cfg.size == "depth":
-                centre = np.asarray(obj.bbox_min) + 0.5 * np.asarray(obj.bbox_size)
-                cs[:2] = project_points(centre[None], pose.R, t, K)[0]
+                cs[:2] = project_points(_box_centre(obj)[None], pose.R, t, K)[0]
                 cs[2] = focal(K) * obj.diameter / t[2]
             if tr.scale is None:
                 ratio = max(tr.box[2], tr.box[3]) / cs[2]
@@ -224,9 +243,33 @@ class PoseTracker:
             if _inside_fraction(box, width, height) < cfg.min_inside:
                 self._lose(tr, "its box left the frame")
                 continue
+            tr.step = 0.0 if tr.t is None else float(np.linalg.norm(t - tr.t)) / obj.diameter
+            tr.centre = np.asarray(pose.R, dtype=np.float64) @ _box_centre(obj) + t
             tr.box, tr.t, tr.measured, tr.state = box, t, measured, TRACKING
             tr.poses, tr.misses, tr.reason = tr.poses + 1, 0, ""
+            moved.append(tr)
+        if cfg.min_separation > 0:
+            self._drop_collisions(moved)
         return [tr for i, tr in self.tracks.items() if not tr.alive and i not in lost_before]
+
+    def _drop_collisions(self, moved: list[Track]) -> None:
+        """Of each pair of this frame's poses that overlap in space, drop the less trusted track."""
+        for i, a in enumerate(moved):
+            for b in moved[i + 1:]:
+                if not (a.alive and b.alive):
+                    continue
+                oa, ob = self.objects[a.obj_id], self.objects[b.obj_id]
+                allowed = self.config.min_separation * 0.5 * (min(oa.bbox_size) + min(ob.bbox_size))
+                gap = float(np.linalg.norm(a.centre - b.centre))
+                if gap >= allowed:
+                    continue
+                fresh_a, fresh_b = a.poses == 1, b.poses == 1
+                drop = b if fresh_a and not fresh_b else a if fresh_b and not fresh_a else \
+                    (a if a.step > b.step else b)
+                other = ob if drop is a else oa
+                self._lose(drop, f"its pose overlaps {other.name}'s ({gap * 1000:.0f} mm between the "
+                                 f"centres, {allowed * 1000:.0f} mm at least for solid objects): an "
+                                 f"identity swap; the next box of this object restarts it")
 
     @staticmethod
     def _lose(tr: Track, reason: str) -> None:

@@ -166,3 +166,55 @@ def test_bad_boxes_and_settings_are_one_line_errors():
         TrackerConfig(patience=-1)
     with pytest.raises(PoselectrError, match="size is 'depth' or 'pose'"):
         TrackerConfig(size="sphere")
+
+
+def _two_tracks(t_cube, t_bar, config=None):
+    tracker = PoseTracker([CUBE, BAR], config)
+    tracker.boxes([_detection(CUBE, t_cube), _detection(BAR, t_bar)])
+    tracker.update([_pose(CUBE, t_cube), _pose(BAR, t_bar)], K, W, H)
+    return tracker
+
+
+def test_a_track_that_slides_onto_another_object_is_dropped_as_an_identity_swap():
+    cube = np.array([0.0, 0.0, 0.8])
+    bar = cube + [0.3, 0.0, 0.0]
+    tracker = _two_tracks(cube, bar)
+    # the bar's box slides onto the cube, 12 cm a frame (under max_jump): its poses follow it
+    lost = []
+    for k in range(1, 4):
+        lost = tracker.update([_pose(CUBE, cube), _pose(BAR, bar - [0.12 * k, 0.0, 0.0])], K, W, H)
+        if lost:
+            break
+    # at 18 cm the two still fit; at 6 cm they do not: the cube's half-width (5 cm) + the bar's
+    # (2 cm) is the least
+    assert k == 2 and [tr.obj_id for tr in lost] == [2]
+    assert "overlaps cube's" in tracker.tracks[2].reason and "identity swap" in tracker.tracks[2].reason
+    assert tracker.tracks[1].state == TRACKING
+    (box,) = tracker.boxes()  # only the cube is cropped now; the bar waits for a box
+    assert box.obj_id == 1
+
+
+@pytest.mark.parametrize("offset", [[0.075, 0.0, 0.0], [0.0, 0.0, 0.3]], ids=["touching", "behind"])
+def test_objects_side_by_side_or_one_behind_the_other_keep_their_tracks(offset):
+    cube = np.array([0.0, 0.0, 0.8])
+    tracker = _two_tracks(cube, cube + offset)  # "behind": same image position, 30 cm deeper
+    tracker.update([_pose(CUBE, cube), _pose(BAR, cube + offset)], K, W, H)
+    assert [tr.state for tr in tracker.tracks.values()] == [TRACKING, TRACKING]
+
+
+def test_a_fresh_detection_is_trusted_over_an_old_track_it_overlaps():
+    cube = np.array([0.0, 0.0, 0.8])
+    tracker = _two_tracks(cube, cube + [0.3, 0.0, 0.0])
+    tracker.update([_pose(CUBE, cube), _pose(BAR, cube + [0.3, 0.0, 0.0])], K, W, H)
+    # a detector says the bar is where the cube's track is: the cube's track is the swapped one
+    tracker.boxes([_detection(BAR, cube)], override=True)
+    lost = tracker.update([_pose(CUBE, cube), _pose(BAR, cube)], K, W, H)  # the cube did not move
+    assert [tr.obj_id for tr in lost] == [1] and tracker.tracks[2].state == TRACKING
+
+
+def test_the_overlap_check_can_be_switched_off():
+    cube = np.array([0.0, 0.0, 0.8])
+    tracker = _two_tracks(cube, cube + [0.01, 0.0, 0.0], TrackerConfig(min_separation=0))
+    assert [tr.state for tr in tracker.tracks.values()] == [TRACKING, TRACKING]
+    with pytest.raises(PoselectrError, match="min_separation"):
+        TrackerConfig(min_separation=-1)
