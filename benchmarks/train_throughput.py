@@ -11,6 +11,8 @@ table gives each one's crops/s and its ratio to today's pipeline measured in thi
 * `online-lite0`: online crops (`OnlineCropDataset`, 2 crops per rendered object), Lite0 with the
   stem + 5 blocks frozen, fp32, the point-matching loss: the shipped training configuration.
 * `online-resnet18`: online crops with the ResNet-18 backbone (bf16).
+* `online-lite0-4k`: `online-lite0` with every mesh decimated to 4,000 faces for rendering
+  (`--online-max-faces 4000`): for scanned meshes such as LM-O's (12-46k faces each).
 
 Usage: python -m benchmarks.train_throughput --data data/synth [--steps 60] [--only NAME,...]
 (run it on an otherwise idle machine: it owns both cores).
@@ -29,6 +31,8 @@ CONFIGS = {
     "png-lite0": dict(data="png", backbone="efficientnet_lite0", freeze=3, bf16=False, loss="paper"),
     "online-lite0": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False, loss="pm"),
     "online-resnet18": dict(data="online", backbone="resnet18", freeze=0, bf16=True, loss="pm"),
+    "online-lite0-4k": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False, loss="pm",
+                            max_faces=4000),
 }
 
 
@@ -57,6 +61,10 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
         ds = PoseCropDataset(reader, "train", input_size=128, train=True, object_list=ids, seed=0)
     else:
         mesh_ids, meshes = dataset_meshes(root)
+        if c.get("max_faces"):
+            from poselectr.synth.decimate import decimate
+
+            meshes = [decimate(mesh, c["max_faces"]) for mesh in meshes]
         params, K, w, h, k = scene_distribution(root)
         ds = OnlineCropDataset(meshes, mesh_ids, length=n, K=K, width=w, height=h,
                                objects_per_image=k, scene=params, crops_per_object=2, seed=0)

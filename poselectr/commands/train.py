@@ -65,6 +65,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "validates)")
     p.add_argument("--online-reuse", type=int, default=2, metavar="C",
                    help="crops cut from each rendered object (own jitter and colours; default 2)")
+    p.add_argument("--online-max-faces", type=int, default=0, metavar="F",
+                   help="render the online training scenes with each mesh decimated to at most F "
+                        "faces (0: the full meshes); rendering pays per triangle, and scanned meshes "
+                        "carry more than a frame shows. Validation and test images are not touched")
     p.add_argument("--checkpoint-every", type=int, default=200,
                    help="also checkpoint every N steps inside an epoch (0: end of epoch only)")
     p.add_argument("--time-budget", type=float, default=0.0,
@@ -134,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
     if args.online < 0 or args.online_reuse < 1:
         raise PoselectrError("--online takes a number of crops per epoch (> 0) and --online-reuse "
                              "a number of crops per rendered object (>= 1)")
+    if args.online_max_faces < 0 or (args.online_max_faces and not args.online):
+        raise PoselectrError("--online-max-faces takes a face budget (> 0, or 0 for the full meshes) "
+                             "and only applies with --online")
     if args.online:
         from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
 
@@ -141,6 +148,13 @@ def run(args: argparse.Namespace) -> int:
         if sorted(mesh_ids) != sorted(obj_ids):
             raise PoselectrError(f"meshes {sorted(mesh_ids)} do not match the objects {obj_ids} "
                                  f"of {args.data}")
+        if args.online_max_faces:
+            from poselectr.synth.decimate import decimate
+
+            full = sum(len(mh.faces) for mh in meshes)
+            meshes = [decimate(mh, args.online_max_faces) for mh in meshes]
+            print(f"training renders: meshes decimated to at most {args.online_max_faces} faces each "
+                  f"({full} -> {sum(len(mh.faces) for mh in meshes)} faces in all)")
         params, K, width, height, per_image = scene_distribution(args.data)
         train_set = OnlineCropDataset(meshes, mesh_ids, length=args.online, K=K, width=width,
                                       height=height, objects_per_image=per_image, scene=params,

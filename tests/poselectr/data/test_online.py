@@ -101,15 +101,16 @@ def test_dataset_meshes_and_scene_distribution_of_a_synth_root(small_bop):
     np.testing.assert_allclose(K_root, K)
 
 
-def test_online_training_through_the_cli(small_bop, tmp_path):
+def test_online_training_through_the_cli(small_bop, tmp_path, capsys):
     from poselectr.checkpoint import load_checkpoint
     from poselectr.cli import main
 
     out = tmp_path / "run"
     args = ["train", "--data", str(small_bop), "--online", "16", "--epochs", "1", "--batch-size", "4",
             "--workers", "0", "--threads", "1", "--no-progress", "--val-limit", "8", "--patience", "0",
-            "--backbone", "efficientnet_lite0", "--out", str(out)]
+            "--backbone", "efficientnet_lite0", "--online-max-faces", "3000", "--out", str(out)]
     assert main(args) == 0
+    assert "meshes decimated to at most 3000 faces" in capsys.readouterr().out
     ck = load_checkpoint(out / "last.pt")
     assert ck["config_obj"].train.loss.kind == "pm" and ck["config_obj"].model.backbone == "efficientnet_lite0"
     assert len(ck["history"]) == 1 and np.isfinite(ck["history"][0]["loss"])
@@ -124,3 +125,5 @@ def test_bad_online_flags_are_one_line_errors(small_bop, tmp_path, capsys):
     assert "--online takes a number of crops per epoch" in capsys.readouterr().err
     assert main([*base, "--online", "8", "--online-reuse", "0"]) == 2
     assert "--online-reuse" in capsys.readouterr().err
+    assert main([*base, "--online-max-faces", "3000"]) == 2
+    assert "only applies with --online" in capsys.readouterr().err
