@@ -150,6 +150,11 @@ class TrainConfig:
     mode); -1 picks the backbone's default (`DEFAULT_FREEZE`), 0 trains the whole backbone.
     `init`: a checkpoint whose weights start the run (fresh optimizer and schedule): a second
     stage of training, e.g. with another loss; recorded so a checkpoint says where it began.
+    `crop_scale_jitter`, `crop_shift_jitter`: the training crops' box jitter (crop side / box
+    side drawn from the range; centre shifted by up to that fraction of the box per axis). They
+    stand for the detector's box errors: the wider they are, the less a crop's framing tells the
+    network about the object's size in it (its depth), and the more a loose detector box is
+    forgiven. Evaluation crops are always 1.2 x the box, centred.
     """
 
     epochs: int = 8
@@ -165,7 +170,16 @@ class TrainConfig:
     max_steps_per_epoch: int = 0
     backbone_freeze: int = -1
     init: str = ""
+    crop_scale_jitter: tuple[float, float] = (1.0, 1.5)
+    crop_shift_jitter: float = 0.15
     loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        lo, hi = self.crop_scale_jitter
+        if not 0 < lo <= hi:
+            raise ConfigError(f"crop scale jitter needs 0 < low <= high (crop side / box side), got {lo}, {hi}")
+        if not 0 <= self.crop_shift_jitter < 1:
+            raise ConfigError(f"crop shift jitter is a fraction of the box in [0, 1), got {self.crop_shift_jitter}")
 
 
 @dataclass(frozen=True)
@@ -183,6 +197,8 @@ class Config:
     @staticmethod
     def from_dict(d: dict[str, Any]) -> Config:
         train = dict(d.get("train", {}))
+        if "crop_scale_jitter" in train:
+            train["crop_scale_jitter"] = tuple(train["crop_scale_jitter"])
         # checkpoints from before the loss choice existed were trained with the paper's loss
         # ... and those from before `project_rotation` matched points under the raw 3x3 output
         loss = LossConfig(**{"kind": "paper", "project_rotation": False, "eta_orthogonal": 0.0,

@@ -65,6 +65,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "validates)")
     p.add_argument("--online-reuse", type=int, default=2, metavar="C",
                    help="crops cut from each rendered object (own jitter and colours; default 2)")
+    p.add_argument("--crop-scale-jitter", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="training crop side / box side drawn from [LO, HI] (default 1.0 1.5): the "
+                        "box errors of the detector the model will get; evaluation crops are 1.2x")
+    p.add_argument("--crop-shift-jitter", type=float, default=None, metavar="S",
+                   help="training crop centre shifted by up to S x the box per axis (default 0.15)")
     p.add_argument("--online-max-faces", type=int, default=0, metavar="F",
                    help="render the online training scenes with each mesh decimated to at most F "
                         "faces (0: the full meshes); rendering pays per triangle, and scanned meshes "
@@ -102,7 +107,9 @@ def build_config(args: argparse.Namespace, num_objects: int):
     fields = {"backbone_freeze": args.freeze, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
               "lr_decay": args.lr_decay, "early_stop_patience": args.patience,
               "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,
-              "num_workers": args.workers, "init": str(args.init) if args.init else None}
+              "num_workers": args.workers, "init": str(args.init) if args.init else None,
+              "crop_scale_jitter": tuple(args.crop_scale_jitter) if args.crop_scale_jitter else None,
+              "crop_shift_jitter": args.crop_shift_jitter}
     bf16 = args.bf16 if args.bf16 is not None else cfg.model.backbone.startswith("resnet")
     t = replace(t, loss=loss, bf16=bf16,
                 **{k: v for k, v in fields.items() if v is not None})
@@ -159,11 +166,15 @@ def run(args: argparse.Namespace) -> int:
         train_set = OnlineCropDataset(meshes, mesh_ids, length=args.online, K=K, width=width,
                                       height=height, objects_per_image=per_image, scene=params,
                                       input_size=m.input_size, translation=m.translation,
-                                      rotation=m.rotation, crops_per_object=args.online_reuse, seed=cfg.train.seed)
+                                      rotation=m.rotation, crops_per_object=args.online_reuse, seed=cfg.train.seed,
+                                      scale_jitter=cfg.train.crop_scale_jitter,
+                                      shift_jitter=cfg.train.crop_shift_jitter)
     else:
         train_set = PoseCropDataset(reader, args.train_split, input_size=m.input_size, train=True,
                                     translation=m.translation, rotation=m.rotation, object_list=obj_ids,
-                                    scene_ids=train_scenes, seed=cfg.train.seed)
+                                    scene_ids=train_scenes, seed=cfg.train.seed,
+                                    scale_jitter=cfg.train.crop_scale_jitter,
+                                    shift_jitter=cfg.train.crop_shift_jitter)
     val_set = PoseCropDataset(reader, val_root_split, input_size=m.input_size, train=False,
                               translation=m.translation, rotation=m.rotation, object_list=obj_ids, scene_ids=val_scenes)
     if args.val_limit and len(val_set) > args.val_limit:

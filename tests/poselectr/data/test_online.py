@@ -101,17 +101,32 @@ def test_dataset_meshes_and_scene_distribution_of_a_synth_root(small_bop):
     np.testing.assert_allclose(K_root, K)
 
 
-def test_online_training_through_the_cli(small_bop, tmp_path, capsys):
+def test_online_training_through_the_cli(small_bop, tmp_path, capsys, monkeypatch):
+    import poselectr.data.online as online
     from poselectr.checkpoint import load_checkpoint
     from poselectr.cli import main
 
+    made = []
+
+    class Spy(online.OnlineCropDataset):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(online, "OnlineCropDataset", Spy)
     out = tmp_path / "run"
     args = ["train", "--data", str(small_bop), "--online", "16", "--epochs", "1", "--batch-size", "4",
             "--workers", "0", "--threads", "1", "--no-progress", "--val-limit", "8", "--patience", "0",
-            "--backbone", "efficientnet_lite0", "--online-max-faces", "3000", "--out", str(out)]
+            "--backbone", "efficientnet_lite0", "--online-max-faces", "3000", "--crop-scale-jitter", "1.1",
+            "1.3", "--crop-shift-jitter", "0.05", "--out", str(out)]
     assert main(args) == 0
     assert "meshes decimated to at most 3000 faces" in capsys.readouterr().out
+    (ds,) = made  # the crops are jittered as asked, and the checkpoint says how
+    assert ds.scale_jitter == (1.1, 1.3) and ds.shift_jitter == 0.05
+    assert max(len(mesh.faces) for mesh in ds.meshes) <= 3000
     ck = load_checkpoint(out / "last.pt")
+    tc = ck["config_obj"].train
+    assert tc.crop_scale_jitter == (1.1, 1.3) and tc.crop_shift_jitter == 0.05
     assert ck["config_obj"].train.loss.kind == "pm" and ck["config_obj"].model.backbone == "efficientnet_lite0"
     assert len(ck["history"]) == 1 and np.isfinite(ck["history"][0]["loss"])
 
@@ -127,3 +142,7 @@ def test_bad_online_flags_are_one_line_errors(small_bop, tmp_path, capsys):
     assert "--online-reuse" in capsys.readouterr().err
     assert main([*base, "--online-max-faces", "3000"]) == 2
     assert "only applies with --online" in capsys.readouterr().err
+    assert main([*base, "--crop-scale-jitter", "1.5", "1.0"]) == 2
+    assert "crop scale jitter needs 0 < low <= high" in capsys.readouterr().err
+    assert main([*base, "--crop-shift-jitter", "-0.1"]) == 2
+    assert "crop shift jitter is a fraction" in capsys.readouterr().err
