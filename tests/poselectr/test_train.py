@@ -207,3 +207,23 @@ def test_rank_check_catches_unsynced_weights_and_shared_shards(tmp_path, mode):
     else:
         what = "identical weights False" if mode == "weights" else "disjoint data shards False"
         assert all(what in a for a in answers.values()), answers
+
+
+def test_crop_jitter_flags_reach_the_training_crops(small_bop, tmp_path, monkeypatch):
+    import poselectr.data.dataset as dataset
+
+    made = []
+
+    class Spy(dataset.PoseCropDataset):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(dataset, "PoseCropDataset", Spy)
+    out = tmp_path / "run"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out), "--epochs", "1",
+                 "--crop-scale-jitter", "1.2", "1.2", "--crop-shift-jitter", "0"]) == 0
+    (train_set,) = [d for d in made if d.train]
+    # no jitter left: a training crop is exactly the evaluation crop of the same instance
+    np.testing.assert_allclose(train_set.crop_box(0, np.random.default_rng(0)), train_set.crop_box(0))
+    assert load_checkpoint(out / "last.pt")["config_obj"].train.crop_scale_jitter == (1.2, 1.2)
