@@ -61,11 +61,13 @@ def load_checkpoint(path: str | Path, expect_preset: str | None = None) -> dict[
 def model_from_checkpoint(path: str | Path, expect_preset: str | None = None):
     """(model in eval mode, Config, checkpoint dict) from a checkpoint file."""
     from poselectr.models import build_model
+    from poselectr.models.coord_head import without_coordinate_head
 
     ckpt = load_checkpoint(path, expect_preset)
     cfg: Config = ckpt["config_obj"]
     model = build_model(cfg.model)
-    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    # a last.pt of a run with the training-only coordinate head carries its weights too
+    missing, unexpected = model.load_state_dict(without_coordinate_head(ckpt["model"]), strict=False)
     if missing or unexpected:
         raise PoselectrError(
             f"{path}: weights do not fit the {cfg.preset}/{cfg.variant} model "

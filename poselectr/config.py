@@ -155,6 +155,9 @@ class TrainConfig:
     stand for the detector's box errors: the wider they are, the less a crop's framing tells the
     network about the object's size in it (its depth), and the more a loose detector box is
     forgiven. Evaluation crops are always 1.2 x the box, centred.
+    `coord_weight`: weight of the training-only coordinate head's loss (`models.coord_head`,
+    `losses.CoordinateLoss`: each cell of the backbone grid regresses the model point it sees),
+    added to the pose loss; 0 (default): no head. Needs rendered depth, so online training.
     """
 
     epochs: int = 8
@@ -172,6 +175,7 @@ class TrainConfig:
     init: str = ""
     crop_scale_jitter: tuple[float, float] = (1.0, 1.5)
     crop_shift_jitter: float = 0.15
+    coord_weight: float = 0.0
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -180,6 +184,8 @@ class TrainConfig:
             raise ConfigError(f"crop scale jitter needs 0 < low <= high (crop side / box side), got {lo}, {hi}")
         if not 0 <= self.crop_shift_jitter < 1:
             raise ConfigError(f"crop shift jitter is a fraction of the box in [0, 1), got {self.crop_shift_jitter}")
+        if not self.coord_weight >= 0:
+            raise ConfigError(f"coord weight must be >= 0 (0: no coordinate head), got {self.coord_weight}")
 
 
 @dataclass(frozen=True)

@@ -123,17 +123,69 @@ def point_matching_loss(points: dict[int, np.ndarray], symmetries: dict[int, tup
     """
     import numpy as np
 
-    S = max(len(symmetries[o][0]) for o in obj_ids)
-    P, SR, ST = [], [], []
+    P = []
     for o in obj_ids:
         pts = np.asarray(points[o], dtype=np.float64)
         idx = np.random.default_rng(0).choice(len(pts), size=n_points, replace=len(pts) < n_points)
         P.append(pts[idx])
+    SR, ST = stack_symmetries(symmetries, obj_ids)
+    return PointMatchingLoss(torch.tensor(np.stack(P)), SR, ST,
+                             torch.tensor([float(diameters[o]) for o in obj_ids]), translation,
+                             project_rotation, eta_orthogonal)
+
+
+def stack_symmetries(symmetries: dict[int, tuple], obj_ids: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-object symmetry transforms padded to one count S (identity rotations, zero offsets):
+    (O, S, 3, 3) rotations and (O, S, 3) translations [m], in `obj_ids` order."""
+    import numpy as np
+
+    S = max(len(symmetries[o][0]) for o in obj_ids)
+    SR, ST = [], []
+    for o in obj_ids:
         Rs, ts = symmetries[o]
         pad = S - len(Rs)
         SR.append(np.concatenate([Rs, np.repeat(np.eye(3)[None], pad, 0)]))
         ST.append(np.concatenate([ts, np.zeros((pad, 3))]))
-    return PointMatchingLoss(torch.tensor(np.stack(P)), torch.tensor(np.stack(SR)),
-                             torch.tensor(np.stack(ST)),
-                             torch.tensor([float(diameters[o]) for o in obj_ids]), translation,
-                             project_rotation, eta_orthogonal)
+    return torch.tensor(np.stack(SR)), torch.tensor(np.stack(ST))
+
+
+class CoordinateLoss(torch.nn.Module):
+    """The coordinate head's loss (`poselectr.models.coord_head`), symmetry-aware.
+
+    coordinates: mean over cells of visible fraction x |pred - x / d|_1 (x the cell's mean model
+    point [m], d the diameter), divided by the visible fraction's sum, minimised over the
+    object's symmetry transforms: a symmetric object seen at pose (R, t) is seen identically at
+    (R S, R s + t), under which the same camera point is the model point S^T (x - s).
+    visibility: binary cross-entropy of the head's logit against each cell's visible fraction.
+
+    Args:
+        sym_R: (O, S, 3, 3), sym_t: (O, S, 3) [m] from `stack_symmetries`.
+        diameters: (O,) [m].
+        eta_visible: weight of the visibility term.
+    """
+
+    def __init__(self, sym_R: torch.Tensor, sym_t: torch.Tensor, diameters: torch.Tensor,
+                 eta_visible: float = 0.1) -> None:
+        super().__init__()
+        self.register_buffer("sym_R", sym_R.float())
+        self.register_buffer("sym_t", sym_t.float())
+        self.register_buffer("diameters", diameters.float())
+        self.eta_visible = eta_visible
+
+    def forward(self, pred: torch.Tensor, coords: torch.Tensor, visible: torch.Tensor,
+                obj_index: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """pred (B, 4, g, g) head outputs; coords (B, 3, g, g) [m]; visible (B, g, g) in [0, 1];
+        obj_index (B,). Returns the scalar and its terms (detached)."""
+        pred = pred.float()
+        b = pred.shape[0]
+        d = self.diameters[obj_index].reshape(b, 1, 1)
+        x = coords.float().flatten(2)  # (B, 3, N)
+        # every symmetry's view of the same camera points: S^T (x - s), in diameters
+        alt = self.sym_R[obj_index].transpose(2, 3) @ (x.unsqueeze(1) - self.sym_t[obj_index].unsqueeze(-1))
+        alt = alt / d.unsqueeze(1)  # (B, S, 3, N)
+        w = visible.float().flatten(1)  # (B, N)
+        err = (pred[:, :3].flatten(2).unsqueeze(1) - alt).abs().sum(2)  # (B, S, N)
+        per_sym = (err * w.unsqueeze(1)).sum(-1) / w.sum(-1).clamp_min(1e-6).unsqueeze(1)
+        coord = per_sym.min(dim=1).values.mean()
+        vis = torch.nn.functional.binary_cross_entropy_with_logits(pred[:, 3].flatten(1), w)
+        return coord + self.eta_visible * vis, {"loss_coord": coord.detach(), "loss_visible": vis.detach()}

@@ -24,8 +24,10 @@ from torch.utils.data import DataLoader, Sampler
 from poselectr.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from poselectr.config import DEFAULT_FREEZE, Config
 from poselectr.evaluate import EvaluationSet, torch_predictor
-from poselectr.losses import point_matching_loss, pose_loss
+from poselectr.losses import CoordinateLoss, point_matching_loss, pose_loss, stack_symmetries
 from poselectr.models import build_model
+from poselectr.models.coord_head import PREFIX as COORD_PREFIX
+from poselectr.models.coord_head import CoordinateHead, without_coordinate_head
 from runtime.errors import PoselectrError
 
 log = logging.getLogger("poselectr.train")
@@ -108,6 +110,13 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     torch.manual_seed(tc.seed)
 
     model = build_model(cfg.model)
+    if tc.coord_weight > 0:
+        side = 2 * cfg.model.grid_size(before_distill=True)
+        if getattr(train_set, "coord_grid", 0) != side:
+            raise PoselectrError(f"coord weight {tc.coord_weight} needs training crops with coordinate "
+                                 f"targets on a {side}x{side} grid, which only online rendering gives "
+                                 "(train with --online N), or pass --coord-weight 0")
+        model.coord_head = CoordinateHead(cfg.model.dim, cfg.model.num_objects)
     if tc.init and not resume:
         init_from_checkpoint(model, cfg, tc.init)
     elif backbone_weights and not resume:
@@ -119,11 +128,13 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         model.backbone.freeze(freeze)
     if tc.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    loss_fn = None
+    loss_fn = coord_fn = None
+    diam = {o.obj_id: o.diameter for o in objects}
+    ids = [o.obj_id for o in objects]
+    sym = {o: (symmetries or {}).get(o, (np.eye(3)[None], np.zeros((1, 3)))) for o in ids}
+    if tc.coord_weight > 0:
+        coord_fn = CoordinateLoss(*stack_symmetries(sym, ids), torch.tensor([diam[o] for o in ids]))
     if tc.loss.kind == "pm":
-        diam = {o.obj_id: o.diameter for o in objects}
-        ids = [o.obj_id for o in objects]
-        sym = {o: (symmetries or {}).get(o, (np.eye(3)[None], np.zeros((1, 3)))) for o in ids}
         loss_fn = point_matching_loss(points, sym, diam, ids, cfg.model.translation,
                                       project_rotation=tc.loss.project_rotation,
                                       eta_orthogonal=tc.loss.eta_orthogonal)
@@ -142,6 +153,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         if ck["config_obj"].model != cfg.model:
             raise PoselectrError(f"{last_path} was trained with another model config; "
                                  "resume with the same preset/variant or a new --out")
+        if (ck["config_obj"].train.coord_weight > 0) != (tc.coord_weight > 0):
+            raise PoselectrError(f"{last_path} was trained with --coord-weight "
+                                 f"{ck['config_obj'].train.coord_weight:g}; resume with it or a new --out")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -197,6 +211,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         sums = {"loss": 0.0, "loss_rot": 0.0, "loss_trans": 0.0, "seen": 0, "time": 0.0}
         if loss_fn is not None and loss_fn.project_rotation:
             sums["loss_orth"] = 0.0
+        if coord_fn is not None:
+            sums["loss_coord"] = sums["loss_visible"] = 0.0
         if epoch == start_epoch and resumed_sums:
             sums.update(resumed_sums)  # the running means of the interrupted epoch go on
         seen, t_epoch = int(sums.pop("seen")), time.perf_counter() - sums.pop("time")
@@ -210,7 +226,10 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             if tc.channels_last:
                 images = images.contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
-                pred = ddp_model(images, batch["obj_index"])
+                if coord_fn is None:
+                    pred = ddp_model(images, batch["obj_index"])
+                else:
+                    pred, dense = ddp_model(images, batch["obj_index"], with_coords=True)
             if loss_fn is None:
                 loss, parts = pose_loss(pred.float(), batch["target"].float(),
                                         tc.loss.eta_rotation, tc.loss.eta_translation)
@@ -218,6 +237,11 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
                 loss, parts = loss_fn(pred, batch["target"], batch["R"], batch["t"], batch["obj_index"],
                                       batch["K"], batch["box"], tc.loss.eta_rotation,
                                       tc.loss.eta_translation)
+            if coord_fn is not None:
+                dense_loss, dense_parts = coord_fn(dense, batch["coords"], batch["coord_visible"],
+                                                   batch["obj_index"])
+                loss = loss + tc.coord_weight * dense_loss
+                parts = {**parts, **dense_parts}
             if not torch.isfinite(loss):
                 raise RuntimeError(f"loss became {loss.item()} at epoch {epoch + 1} step {step}; "
                                    "lower --lr")
@@ -336,11 +360,16 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
         raise PoselectrError(f"--init {path}: that checkpoint is a different model "
                              f"({ck['config_obj'].preset}/{ck['config_obj'].variant}); pass the same "
                              "--preset/--variant/--backbone it was trained with")
+    # the training-only coordinate head starts fresh, whether or not that run had one
+    state = without_coordinate_head(ck["model"])
     if theirs.num_objects == cfg.model.num_objects:
-        model.load_state_dict(ck["model"])
-        return []
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if unexpected or any(not k.startswith(COORD_PREFIX) for k in missing):
+            raise PoselectrError(f"--init {path}: weights do not fit this model (missing {missing[:4]}, "
+                                 f"unexpected {unexpected[:4]})")
+        return sorted(missing)
     own = model.state_dict()
-    taken = {k: v for k, v in ck["model"].items() if k in own and own[k].shape == v.shape}
+    taken = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     fresh = sorted(k for k in own if k not in taken)
     model.load_state_dict({**own, **taken})
     log.info("init: %d of %d tensors from %s (%d objects there, %d here); left fresh: %s",
@@ -359,7 +388,9 @@ def deployable(snapshot: dict) -> dict:
     """A checkpoint without optimizer/RNG state: what eval, export and users need (1/3 the size);
     `last.pt` keeps everything for --resume."""
     keep = ("config", "model", "epoch", "history", "best_metric", "objects")
-    return {k: snapshot[k] for k in keep}
+    out = {k: snapshot[k] for k in keep}
+    out["model"] = without_coordinate_head(out["model"])  # training-only
+    return out
 
 
 def validate(model, dataset, objects, points, cfg: Config, batch_size: int = 64) -> dict:

@@ -349,6 +349,30 @@ MUTANTS: list[Mutant] = [
         ["tests/poselectr/synth/test_synth_bop_models.py::test_bop_models_keep_their_ids_and_symmetries_through_synth"],
         "renders of a BOP models folder are labelled 1..N instead of the BOP ids",
     ),
+    Mutant(
+        "coords-transposed-pose",
+        "poselectr/data/coordinates.py",
+        "@ np.asarray(R, dtype=np.float64)  # R^T (X - t)",
+        "@ np.asarray(R, dtype=np.float64).T",
+        ["tests/poselectr/data/test_coordinates.py"],
+        "coordinate targets use R instead of R^T: camera points mapped into the wrong model frame",
+    ),
+    Mutant(
+        "coord-loss-no-symmetry",
+        "poselectr/losses.py",
+        "coord = per_sym.min(dim=1).values.mean()",
+        "coord = per_sym[:, 0].mean()",
+        ["tests/poselectr/test_losses.py::test_coordinate_loss_forgives_only_the_symmetry"],
+        "the coordinate loss charges a symmetric object's equivalent points",
+    ),
+    Mutant(
+        "coord-head-shipped",
+        "poselectr/train.py",
+        'out["model"] = without_coordinate_head(out["model"])  # training-only',
+        "pass",
+        ["tests/poselectr/data/test_online.py::test_coordinate_head_trains_online_and_stays_out_of_the_deployed_model"],
+        "best.pt keeps the training-only coordinate head's weights",
+    ),
 ]
 
 

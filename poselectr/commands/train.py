@@ -74,6 +74,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="render the online training scenes with each mesh decimated to at most F "
                         "faces (0: the full meshes); rendering pays per triangle, and scanned meshes "
                         "carry more than a frame shows. Validation and test images are not touched")
+    p.add_argument("--coord-weight", type=float, default=None, metavar="W",
+                   help="train a coordinate head beside the pose (each cell of the backbone grid "
+                        "regresses the model point it sees; training only, never exported) with "
+                        "this weight on its loss (default 0: off); needs --online")
     p.add_argument("--checkpoint-every", type=int, default=200,
                    help="also checkpoint every N steps inside an epoch (0: end of epoch only)")
     p.add_argument("--time-budget", type=float, default=0.0,
@@ -109,7 +113,7 @@ def build_config(args: argparse.Namespace, num_objects: int):
               "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,
               "num_workers": args.workers, "init": str(args.init) if args.init else None,
               "crop_scale_jitter": tuple(args.crop_scale_jitter) if args.crop_scale_jitter else None,
-              "crop_shift_jitter": args.crop_shift_jitter}
+              "crop_shift_jitter": args.crop_shift_jitter, "coord_weight": args.coord_weight}
     bf16 = args.bf16 if args.bf16 is not None else cfg.model.backbone.startswith("resnet")
     t = replace(t, loss=loss, bf16=bf16,
                 **{k: v for k, v in fields.items() if v is not None})
@@ -148,6 +152,9 @@ def run(args: argparse.Namespace) -> int:
     if args.online_max_faces < 0 or (args.online_max_faces and not args.online):
         raise PoselectrError("--online-max-faces takes a face budget (> 0, or 0 for the full meshes) "
                              "and only applies with --online")
+    if cfg.train.coord_weight > 0 and not args.online:
+        raise PoselectrError("--coord-weight needs --online N: its per-cell targets come from the "
+                             "rendered depth, which a dataset's training split does not give here")
     if args.online:
         from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
 
@@ -163,12 +170,15 @@ def run(args: argparse.Namespace) -> int:
             print(f"training renders: meshes decimated to at most {args.online_max_faces} faces each "
                   f"({full} -> {sum(len(mh.faces) for mh in meshes)} faces in all)")
         params, K, width, height, per_image = scene_distribution(args.data)
+        # the coordinate head predicts on twice the backbone grid
+        coord_grid = 2 * m.grid_size(before_distill=True) if cfg.train.coord_weight > 0 else 0
         train_set = OnlineCropDataset(meshes, mesh_ids, length=args.online, K=K, width=width,
                                       height=height, objects_per_image=per_image, scene=params,
                                       input_size=m.input_size, translation=m.translation,
                                       rotation=m.rotation, crops_per_object=args.online_reuse, seed=cfg.train.seed,
                                       scale_jitter=cfg.train.crop_scale_jitter,
-                                      shift_jitter=cfg.train.crop_shift_jitter)
+                                      shift_jitter=cfg.train.crop_shift_jitter,
+                                      coord_grid=coord_grid)
     else:
         train_set = PoseCropDataset(reader, args.train_split, input_size=m.input_size, train=True,
                                     translation=m.translation, rotation=m.rotation, object_list=obj_ids,

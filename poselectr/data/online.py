@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from poselectr.data.augment import ColorAugment
+from poselectr.data.coordinates import crop_model_coordinates
 from poselectr.data.dataset import IMAGENET_MEAN, IMAGENET_STD
 from poselectr.synth.generate import isolated_inside
 from poselectr.synth.objects import ObjectModel, builtin_objects, load_user_mesh, occluder_shapes
@@ -93,6 +94,9 @@ class OnlineCropDataset(torch.utils.data.Dataset):
         occluders: draw the occluder shapes the data engine draws.
         crops_per_object: crops cut from each rendered object (each with its own box jitter and
             colour augmentation): 2 halves the rendering per crop, as a dataset read twice would.
+        coord_grid: also give each item the coordinate head's targets on a coord_grid x
+            coord_grid grid of its crop (`data.coordinates`): "coords" (3, g, g) model
+            coordinates [m] and "coord_visible" (g, g) visible fractions; 0: none (no depth read).
     """
 
     ordered = True  # read in index order: consecutive items share a scene's render
@@ -104,7 +108,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
         rotation: str = "allocentric",
         scale_jitter: tuple[float, float] = (1.0, 1.5), shift_jitter: float = 0.15,
         augment: ColorAugment | None | bool = None, min_visib: float = 0.1, occluders: bool = True,
-        crops_per_object: int = 1, seed: int = 0,
+        crops_per_object: int = 1, coord_grid: int = 0, seed: int = 0,
     ) -> None:
         if translation not in TRANSLATION_MODES:
             raise PoselectrError(f"unknown translation mode {translation!r}; choose one of {TRANSLATION_MODES}")
@@ -127,6 +131,9 @@ class OnlineCropDataset(torch.utils.data.Dataset):
         self.min_visib = float(min_visib)
         self.use_occluders = bool(occluders)
         self.crops_per_object = max(1, int(crops_per_object))
+        self.coord_grid = int(coord_grid)
+        if self.coord_grid < 0:
+            raise PoselectrError(f"coord_grid is a number of cells per side (0: off), got {coord_grid}")
         self.seed = int(seed)
         self.epoch = 0
         self.diameters = [m.diameter for m in self.meshes]
@@ -186,7 +193,7 @@ class OnlineCropDataset(torch.utils.data.Dataset):
             bg = self._background(int(rng.integers(BACKGROUND_POOL)))
             fx, fy = rng.random(2) < 0.5
             bg = np.ascontiguousarray(bg[::-1 if fy else 1, ::-1 if fx else 1])
-            out = r.render(K, spec.placements, bg, spec.light, spec.ids)
+            out = r.render(K, spec.placements, bg, spec.light, spec.ids, with_depth=self.coord_grid > 0)
             rgb = sensor_effects(out.rgb, rng) if self.scene.sensor else out.rgb
             boxes = [r.projected_bbox(K, p) for p in spec.placements]
             usable = []
@@ -204,7 +211,8 @@ class OnlineCropDataset(torch.utils.data.Dataset):
                 usable.append((k, (float(cols[0]), float(rows[0]), float(cols[-1] - cols[0]),
                                    float(rows[-1] - rows[0]))))
             if usable:
-                return {"rgb": rgb, "objects": spec.objects, "usable": usable}
+                return {"rgb": rgb, "objects": spec.objects, "usable": usable, "ids": out.ids,
+                        "depth": out.depth}
         raise PoselectrError(f"{MAX_REDRAWS} scenes in a row left every object under "
                              f"{self.min_visib:.0%} visible; lower the occluder rate")
 
@@ -227,7 +235,12 @@ class OnlineCropDataset(torch.utils.data.Dataset):
         R, t = np.asarray(target.R, np.float64), np.asarray(target.t, np.float64)
         code = encode_translation(t, self.K, box, self.translation)
         obj_index = int(target.mesh)
-        return {
+        item = {}
+        if self.coord_grid:
+            coords, visible = crop_model_coordinates(sc["depth"], sc["ids"], slot + 1, self.K, R, t,
+                                                     box, self.coord_grid)
+            item = {"coords": torch.from_numpy(coords), "coord_visible": torch.from_numpy(visible)}
+        return item | {
             "image": torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1), dtype=np.float32)),
             "obj_index": torch.tensor(obj_index, dtype=torch.int64),
             "obj_id": torch.tensor(self.obj_ids[obj_index], dtype=torch.int64),

@@ -37,12 +37,26 @@ class PoseLecTr(nn.Module):
         self.graph = graph
         self.head = head
         self.input_size = input_size
+        # training-only (`poselectr.models.coord_head`): attached by the trainer, never exported
+        self.coord_head: nn.Module | None = None
 
-    def forward(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
-        return self.head(self.features(image), obj_index)
+    def forward(self, image: torch.Tensor, obj_index: torch.Tensor, with_coords: bool = False):
+        """(B, 12) pose outputs; with `with_coords` (training, with a coordinate head attached)
+        also the head's (B, 4, 2h, 2w) dense outputs, from the same forward pass."""
+        grid = self.grid(image)
+        pose = self.head(self.nodes(grid), obj_index)
+        if not with_coords:
+            return pose
+        if self.coord_head is None:
+            raise PoselectrError("with_coords needs a coordinate head (TrainConfig.coord_weight > 0)")
+        return pose, self.coord_head(grid, obj_index)
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) crops -> (B, N, D) graph-node features, what the head reads."""
+        return self.nodes(self.grid(image))
+
+    def grid(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) crops -> (B, D, S/16, S/16) projected backbone features."""
         if image.dim() != 4 or image.shape[1] != 3:
             raise PoselectrError(f"expected images (B, 3, H, W), got shape {tuple(image.shape)}")
         if image.shape[-2:] != (self.input_size, self.input_size):
@@ -50,7 +64,11 @@ class PoseLecTr(nn.Module):
                 f"expected {self.input_size}x{self.input_size} crops, got "
                 f"{image.shape[-2]}x{image.shape[-1]}; resize to the preset's input size"
             )
-        x = self.proj(self.backbone(image))  # (B, D, h, w)
+        return self.proj(self.backbone(image))
+
+    def nodes(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, D, h, w) projected grid -> (B, N, D) graph-node features (attention, distilling,
+        graph block)."""
         b, d, h, w = x.shape
         x = x.flatten(2).transpose(1, 2) + self.pos  # (B, N, D)
         for stage in self.stages:

@@ -180,3 +180,63 @@ def test_checkpoints_from_before_the_projection_keep_their_raw_pm_loss():
     assert back.train.loss.kind == "pm" and not back.train.loss.project_rotation
     assert back.train.loss.eta_orthogonal == 0.0 and back.train.init == ""
     assert Config.from_dict(new.to_dict()) == new
+
+
+def _coordinate_case(symmetric: bool, offset: float = 0.01):
+    """A 4x4 grid of model points [m] of one object (diameter 0.1 m), half its cells visible,
+    and the loss for it (a continuous symmetry about z through (0, 0, offset), or none)."""
+    from poselectr.losses import CoordinateLoss, stack_symmetries
+
+    rng = np.random.default_rng(0)
+    coords = torch.tensor(rng.uniform(-0.05, 0.05, size=(1, 3, 4, 4)), dtype=torch.float32)
+    visible = torch.zeros(1, 4, 4)
+    visible[0, :, :2] = 1.0
+    visible[0, 0, 2] = 0.5
+    sym = symmetry_transforms([((0, 0, 1), (0, 0, offset))]) if symmetric else symmetry_transforms()
+    loss = CoordinateLoss(*stack_symmetries({1: sym}, [1]), torch.tensor([0.1]))
+    return coords, visible, loss, sym
+
+
+def _coord_pred(points_m: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    logit = torch.logit(visible.clamp(0.01, 0.99))
+    return torch.cat([points_m / 0.1, logit[:, None]], dim=1)
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_coordinate_loss_forgives_only_the_symmetry(symmetric):
+    coords, visible, loss, _ = _coordinate_case(symmetric)
+    idx = torch.zeros(1, dtype=torch.int64)
+    _, parts = loss(_coord_pred(coords, visible), coords, visible, idx)
+    assert parts["loss_coord"] < 1e-6
+    # the points the object shows when turned by 90 deg about its symmetry axis (through its offset)
+    S = torch.tensor(axis_angle_matrix(np.array([0, 0, 1.0]), np.pi / 2), dtype=torch.float32)
+    s = torch.tensor([0, 0, 0.01]) - S @ torch.tensor([0, 0, 0.01])
+    turned = (S.T @ (coords.flatten(2) - s[:, None])).reshape(coords.shape)
+    _, parts = loss(_coord_pred(turned, visible), coords, visible, idx)
+    if symmetric:
+        assert parts["loss_coord"] < 1e-5
+    else:
+        assert parts["loss_coord"] > 0.1
+
+
+def test_coordinate_loss_ignores_cells_without_the_object():
+    coords, visible, loss, _ = _coordinate_case(False)
+    idx = torch.zeros(1, dtype=torch.int64)
+    pred = _coord_pred(coords, visible)
+    garbage = pred.clone()
+    garbage[:, :3, :, 3] += 5.0  # a column with no visible sample
+    a = loss(pred, coords, visible, idx)[1]["loss_coord"]
+    b = loss(garbage, coords, visible, idx)[1]["loss_coord"]
+    assert a == b
+    half = pred.clone()
+    half[:, 0, 0, 2] += 1.0  # the half-visible cell, one diameter off in x
+    c = loss(half, coords, visible, idx)[1]["loss_coord"]
+    assert c.item() == pytest.approx(0.5 / visible.sum().item(), rel=1e-4)
+
+
+def test_coordinate_loss_visibility_term_answers_to_the_mask():
+    coords, visible, loss, _ = _coordinate_case(False)
+    idx = torch.zeros(1, dtype=torch.int64)
+    right = loss(_coord_pred(coords, visible), coords, visible, idx)[1]["loss_visible"]
+    wrong = loss(_coord_pred(coords, 1 - visible), coords, visible, idx)[1]["loss_visible"]
+    assert wrong > right + 1.0

@@ -146,3 +146,36 @@ def test_bad_online_flags_are_one_line_errors(small_bop, tmp_path, capsys):
     assert "crop scale jitter needs 0 < low <= high" in capsys.readouterr().err
     assert main([*base, "--crop-shift-jitter", "-0.1"]) == 2
     assert "crop shift jitter is a fraction" in capsys.readouterr().err
+
+
+def test_coordinate_head_trains_online_and_stays_out_of_the_deployed_model(small_bop, tmp_path, capsys):
+    from poselectr.checkpoint import load_checkpoint, model_from_checkpoint
+    from poselectr.cli import main
+    from poselectr.models.coord_head import PREFIX
+
+    out = tmp_path / "run"
+    base = ["train", "--data", str(small_bop), "--online", "16", "--batch-size", "4",
+            "--steps-per-epoch", "2", "--workers", "0", "--threads", "1", "--no-progress",
+            "--val-limit", "8", "--patience", "0", "--backbone", "efficientnet_lite0"]
+    args = [*base, "--epochs", "2", "--coord-weight", "0.5", "--out", str(out)]
+    assert main([*args, "--time-budget", "1e-9"]) == 0  # stops after one step: resume goes on
+    assert main([*args, "--resume"]) == 0
+    last = load_checkpoint(out / "last.pt")
+    head = {k for k in last["model"] if k.startswith(PREFIX)}
+    assert head and last["config_obj"].train.coord_weight == 0.5
+    h = last["history"]
+    assert len(h) == 2 and all(0 < e["loss_coord"] < 10 and e["loss_visible"] > 0 for e in h)
+    # best.pt is the deployable network alone; last.pt loads for evaluation too
+    assert not [k for k in load_checkpoint(out / "best.pt")["model"] if k.startswith(PREFIX)]
+    model, _, _ = model_from_checkpoint(out / "last.pt")
+    assert model.coord_head is None
+    # a next stage without the head starts from that run's weights
+    nxt = tmp_path / "next"
+    assert main([*base, "--epochs", "1", "--init", str(out / "last.pt"), "--out", str(nxt)]) == 0
+    # resuming with another head choice is refused in one line, as is the head without --online
+    capsys.readouterr()
+    assert main([*base, "--epochs", "2", "--out", str(out), "--resume"]) == 2
+    assert "resume with it or a new --out" in capsys.readouterr().err
+    assert main(["train", "--data", str(small_bop), "--coord-weight", "1", "--workers", "0",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "--coord-weight needs --online" in capsys.readouterr().err

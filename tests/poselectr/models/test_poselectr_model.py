@@ -81,3 +81,25 @@ def test_bad_inputs_are_named():
         make_config("tiny")
     with pytest.raises(ConfigError, match="no-attention"):
         make_config("edge", "nope")
+
+
+def test_coordinate_head_reads_the_backbone_grid_and_leaves_the_pose_alone():
+    from poselectr.models.coord_head import CoordinateHead
+
+    cfg = make_config("edge", num_objects=3).model
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    x, idx = torch.randn(2, 3, 128, 128), torch.tensor([0, 2])
+    with pytest.raises(PoselectrError, match="coordinate head"):
+        model(x, idx, with_coords=True)
+    pose = model(x, idx)
+    model.coord_head = CoordinateHead(cfg.dim, cfg.num_objects).eval()
+    pose2, dense = model(x, idx, with_coords=True)
+    assert dense.shape == (2, 4, 16, 16)
+    assert torch.equal(pose, pose2) and torch.equal(pose, model(x, idx))
+    # object-aware: object 2's channels, not object 0's
+    full = model.coord_head.out(model.coord_head.refine(model.coord_head.up(model.coord_head.reduce(model.grid(x)))))
+    assert torch.allclose(dense[1], full[1, 8:12], atol=1e-6)
+    # its loss trains the backbone the pose reads
+    dense.sum().backward()
+    assert model.proj[0].weight.grad.abs().sum() > 0
