@@ -156,7 +156,7 @@ class TrainConfig:
     network about the object's size in it (its depth), and the more a loose detector box is
     forgiven. Evaluation crops are always 1.2 x the box, centred.
     `coord_weight`: weight of the training-only coordinate head's loss (`models.coord_head`,
-    `losses.CoordinateLoss`: each cell of the backbone grid regresses the model point it sees),
+    `losses.CoordinateLoss`: each cell of twice the backbone grid regresses the model point it sees),
     added to the pose loss; 0 (default): no head. Needs rendered depth, so online training.
     """
 

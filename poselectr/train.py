@@ -351,8 +351,12 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
     model of other objects (the built-ins' edge model for LM-O, say) gives every tensor but the
     per-object output layer, which keeps its fresh identity-pose initialisation.
 
+    The training-only coordinate head (if attached) always starts fresh, whether or not the
+    checkpoint's run trained one.
+
     Returns:
-        The names of the tensors left at their initialisation (empty for the same model).
+        The names of the tensors left at their initialisation (for the same model: none, or the
+        coordinate head's).
     """
     ck = load_checkpoint(path)
     theirs = ck["config_obj"].model

@@ -75,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "faces (0: the full meshes); rendering pays per triangle, and scanned meshes "
                         "carry more than a frame shows. Validation and test images are not touched")
     p.add_argument("--coord-weight", type=float, default=None, metavar="W",
-                   help="train a coordinate head beside the pose (each cell of the backbone grid "
+                   help="train a coordinate head beside the pose (each cell of twice the backbone grid "
                         "regresses the model point it sees; training only, never exported) with "
                         "this weight on its loss (default 0: off); needs --online")
     p.add_argument("--checkpoint-every", type=int, default=200,
