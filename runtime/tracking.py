@@ -17,7 +17,12 @@ bad pose is not yet a lost object: up to `TrackerConfig.patience` frames in a ro
 jumping poses keep the last good box (state ``coasting``) before the track is dropped. One track
 per object id.
 
-Pure numpy: no torch, no OpenCV.
+Optionally (`TrackerConfig.max_appearance`, off by default), the pixels are checked too: a
+track's box centre keeps a colour signature (`runtime.appearance`) from its first pose, and a
+pose whose box shows colours too far from it is rejected as a jumping pose is (coasting, then
+lost): the one check that sees a swap onto an object no other track follows.
+
+numpy only (OpenCV for the appearance check, when it is on); no torch.
 """
 
 from __future__ import annotations
@@ -60,6 +65,11 @@ class TrackerConfig:
             at least about that far apart; 0: no check). Of the two, the track that moved more
             this frame (in diameters) is dropped, unless one has just been started by a
             detection, which is then trusted over the other's pose.
+        max_appearance: reject a pose whose box centre's colour signature lies further than this
+            (Hellinger distance, 0..1) from the track's (`runtime.appearance`; needs the frame
+            in `update`); 0 (default): no check.
+        appearance_rate: how fast an accepted pose's signature updates the track's (a running
+            mean: light and viewpoint change slowly, a swap at once).
     """
 
     velocity: bool = True
@@ -69,8 +79,15 @@ class TrackerConfig:
     size: str = "depth"
     scale_range: tuple[float, float] = (0.2, 1.5)
     min_separation: float = 1.0
+    max_appearance: float = 0.0
+    appearance_rate: float = 0.1
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.max_appearance <= 1.0:
+            raise PoselectrError(f"max_appearance is a Hellinger distance in [0, 1] (0: no check), "
+                                 f"got {self.max_appearance}")
+        if not 0.0 <= self.appearance_rate <= 1.0:
+            raise PoselectrError(f"appearance_rate is a fraction in [0, 1], got {self.appearance_rate}")
         if not self.min_separation >= 0:
             raise PoselectrError(f"min_separation is a factor >= 0 (0: no check), got {self.min_separation}")
         if not self.max_jump > 0:
@@ -109,6 +126,7 @@ class Track:
     measured: np.ndarray | None = field(default=None, repr=False)  # last pose's (cx, cy, log side)
     centre: np.ndarray | None = field(default=None, repr=False)  # last 3D box centre [m], camera frame
     step: float = 0.0  # the last pose's move from the one before [diameters]
+    signature: np.ndarray | None = field(default=None, repr=False)  # colour signature (appearance)
 
     @property
     def alive(self) -> bool:
@@ -196,13 +214,16 @@ class PoseTracker:
         rest = [i for i, tr in self.tracks.items() if tr.alive and i not in used]
         return [Detection(i, self.tracks[i].box) for i in used + rest]
 
-    def update(self, poses: Iterable[Pose], K: np.ndarray, width: int, height: int) -> list[Track]:
+    def update(self, poses: Iterable[Pose], K: np.ndarray, width: int, height: int,
+               image: np.ndarray | None = None) -> list[Track]:
         """Move each live track to the box of its object's pose in this frame, or drop it.
 
         Args:
             poses: the poses the pipeline returned for `boxes()`'s boxes.
             K: (3, 3) camera matrix [px] they were decoded with.
             width, height: the frame size [px].
+            image: (height, width, 3) uint8 BGR frame the poses come from (the pipeline's
+                prepared frame), for the appearance check; without it the check is skipped.
 
         Returns:
             The tracks lost in this frame.
@@ -234,6 +255,8 @@ class PoseTracker:
                 ratio = max(tr.box[2], tr.box[3]) / cs[2]
                 tr.scale = float(np.clip(ratio, *cfg.scale_range))
             cs[2] *= tr.scale
+            if cfg.max_appearance > 0 and image is not None and not self._looks_the_same(tr, image, cs):
+                continue
             measured = np.array([cs[0], cs[1], np.log(cs[2])])
             # constant velocity in (centre, log side): the motion between the last two poses
             nxt = measured + (measured - tr.measured) if cfg.velocity and tr.measured is not None \
@@ -270,6 +293,27 @@ class PoseTracker:
                 self._lose(drop, f"its pose overlaps {other.name}'s ({gap * 1000:.0f} mm between the "
                                  f"centres, {allowed * 1000:.0f} mm at least for solid objects): an "
                                  f"identity swap; the next box of this object restarts it")
+
+    def _looks_the_same(self, tr: Track, image: np.ndarray, cs: np.ndarray) -> bool:
+        """The appearance check of a pose whose box is `cs` (centre, side) [px]: first pose sets
+        the signature, later ones must stay within `max_appearance` of it (else rejected)."""
+        from runtime.appearance import colour_signature, signature_distance
+
+        cfg = self.config
+        sig = colour_signature(image, (float(cs[0]), float(cs[1])), float(cs[2]))
+        if sig is None:
+            return True  # outside the frame: the box check decides
+        if tr.signature is None:
+            tr.signature = sig
+            return True
+        d = signature_distance(tr.signature, sig)
+        if d > cfg.max_appearance:
+            self._reject(tr, f"its box no longer looks like the object it started on (colour distance "
+                             f"{d:.2f} > {cfg.max_appearance:.2f}): a swap onto another object or an "
+                             "occlusion")
+            return False
+        tr.signature = (1.0 - cfg.appearance_rate) * tr.signature + cfg.appearance_rate * sig
+        return True
 
     @staticmethod
     def _lose(tr: Track, reason: str) -> None:

@@ -373,6 +373,22 @@ MUTANTS: list[Mutant] = [
         ["tests/poselectr/data/test_online.py::test_coordinate_head_trains_online_and_stays_out_of_the_deployed_model"],
         "best.pt keeps the training-only coordinate head's weights",
     ),
+    Mutant(
+        "tracking-appearance-ignored",
+        "runtime/tracking.py",
+        "        if d > cfg.max_appearance:",
+        "        if False:",
+        ["tests/runtime/test_tracking.py"],
+        "the appearance check never rejects: a track that slid onto another object follows it",
+    ),
+    Mutant(
+        "tracking-appearance-grey-by-hue",
+        "runtime/appearance.py",
+        "    coloured = sat >= MIN_SATURATION",
+        "    coloured = sat >= 0",
+        ["tests/runtime/test_tracking.py"],
+        "grey pixels are binned by their (meaningless) hue: a silver object swapped for a dark one looks the same",
+    ),
 ]
 
 

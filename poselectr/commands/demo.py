@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--track", action="store_true",
                    help="boxes from the first frame only; later ones follow the poses "
                         "(runtime.tracking); lost objects count as misses")
+    p.add_argument("--track-appearance", type=float, default=0.0, metavar="D",
+                   help="with --track: drop a track whose box stops looking like its object "
+                        "(colour-signature distance above D, 0..1; 0: no check)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-frame lines")
 
 
@@ -72,9 +75,9 @@ def run(args: argparse.Namespace) -> int:
     pipeline = PosePipeline(session)
     tracker = None
     if args.track:
-        from runtime.tracking import PoseTracker
+        from runtime.tracking import PoseTracker, TrackerConfig
 
-        tracker = PoseTracker(meta.objects)
+        tracker = PoseTracker(meta.objects, TrackerConfig(max_appearance=args.track_appearance))
     logger = None
     if not args.no_rerun:
         from viz.rerun_log import RerunLogger
@@ -94,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
             else:
                 poses = pipeline.process(frame, tracker.boxes(visible if frame.index == 0 else []))
                 h, w = frame.image.shape[:2]
-                tracker.update(poses, pipeline.last_K, w, h)
+                tracker.update(poses, pipeline.last_K, w, h, image=pipeline.last_image)
                 # scored like the per-frame boxes: every visible object once, a lost one a miss
                 seen = {p.obj_id for p in poses}
                 missed = [obj_id for obj_id, _ in visible if obj_id not in seen]

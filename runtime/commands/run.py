@@ -45,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "boxes-file entries for a frame re-anchor tracks, --box and \"*\" only start them "
              "(default: on when boxes are given)",
     )
+    parser.add_argument(
+        "--track-appearance", type=float, default=0.0, metavar="D",
+        help="drop a track whose box centre stops looking like the object it started on: D is the "
+             "largest colour-signature distance allowed (Hellinger, 0..1; e.g. 0.5); 0 (default): no "
+             "check. For one tracked object in clutter, where no second track can overlap it",
+    )
     parser.add_argument("--threads", type=int, default=2, help="inference threads (0: one per core)")
     parser.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                         help="inference engine for the .onnx file (openvino: pip install openvino)")
@@ -196,9 +202,9 @@ def run(args: argparse.Namespace) -> int:
             meta.object_index(obj_id)  # fail before opening the camera, not at frame 1000
     tracker = None
     if schedule is not None and args.track is not False:
-        from runtime.tracking import PoseTracker
+        from runtime.tracking import PoseTracker, TrackerConfig
 
-        tracker = PoseTracker(meta.objects)
+        tracker = PoseTracker(meta.objects, TrackerConfig(max_appearance=args.track_appearance))
 
     intrinsics = None
     if args.intrinsics:
@@ -263,7 +269,7 @@ def run(args: argparse.Namespace) -> int:
             lost = []
             if tracker is not None:
                 h, w = pipeline.last_image.shape[:2]
-                lost = tracker.update(poses, pipeline.last_K, w, h)
+                lost = tracker.update(poses, pipeline.last_K, w, h, image=pipeline.last_image)
             timings = pipeline.last_timings
             if out is not None:
                 record = {

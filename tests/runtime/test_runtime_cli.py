@@ -125,6 +125,25 @@ def test_tracking_is_on_when_boxes_are_given(setup, capsys):
     assert {"/metrics/tracking/obj_000001", "/world/camera/image/tracker/obj_000001"} <= paths
 
 
+def test_track_appearance_reaches_the_tracker_with_the_frames(setup, monkeypatch):
+    import runtime.tracking as tracking
+
+    seen = []
+    update = tracking.PoseTracker.update
+
+    def spy(self, poses, K, width, height, image=None):
+        seen.append((self.config.max_appearance, None if image is None else image.shape))
+        return update(self, poses, K, width, height, image=image)
+
+    monkeypatch.setattr(tracking.PoseTracker, "update", spy)
+    rc = run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
+                  "--box", "1," + ",".join(str(v) for v in BOX1), "-q", "--track-appearance", "0.3"])
+    assert rc == 0 and seen and all(a == 0.3 and shape is not None and shape[2] == 3 for a, shape in seen)
+    with pytest.raises(PoselectrError, match="Hellinger distance in"):
+        run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
+                 "--box", "1," + ",".join(str(v) for v in BOX1), "-q", "--track-appearance", "2"])
+
+
 def test_track_without_a_box_is_refused(setup, capsys):
     with pytest.raises(PoselectrError, match="--track needs a box to start from"):
         run_cli(["--model", setup["model"], "--source", setup["frames"], "--track"])

@@ -218,3 +218,56 @@ def test_the_overlap_check_can_be_switched_off():
     assert [tr.state for tr in tracker.tracks.values()] == [TRACKING, TRACKING]
     with pytest.raises(PoselectrError, match="min_separation"):
         TrackerConfig(min_separation=-1)
+
+
+def _frame(t, colour_bgr, rng_seed=0):
+    """A textured grey frame with a filled square of `colour_bgr` where CUBE at `t` projects."""
+    rng = np.random.default_rng(rng_seed)
+    img = rng.integers(90, 150, size=(H, W, 3), dtype=np.uint8)
+    cx, cy, side = _centre_side(projected_box(CUBE, np.eye(3), np.asarray(t, float), K))
+    half = int(0.35 * side)
+    img[int(cy) - half:int(cy) + half, int(cx) - half:int(cx) + half] = colour_bgr
+    return img
+
+
+@pytest.mark.parametrize("swap", [(40, 200, 40), (60, 60, 60)], ids=["red-to-green", "silver-to-dark"])
+def test_a_track_whose_box_starts_showing_another_object_is_dropped(swap):
+    # one tracked object: no second track to overlap with, only the pixels show the swap
+    start = (40, 40, 200) if swap[0] == 40 else (190, 190, 190)
+    for check in (0.4, 0.0):
+        tracker = PoseTracker([CUBE], TrackerConfig(max_appearance=check, patience=1))
+        tracker.boxes([_detection(CUBE, _motion(0))])
+        lost = []
+        for k in range(12):
+            colour = start if k < 6 else swap  # from frame 6 the crop shows another object
+            lost = tracker.update([_pose(CUBE, _motion(k))], K, W, H, image=_frame(_motion(k), colour))
+            if lost:
+                break
+        if check:
+            assert lost and k == 7 and "no longer looks like the object" in lost[0].reason
+        else:
+            assert not lost and tracker.tracks[1].state == TRACKING
+
+
+def test_slow_light_changes_and_moving_texture_keep_the_track():
+    tracker = PoseTracker([CUBE], TrackerConfig(max_appearance=0.4, patience=0))
+    tracker.boxes([_detection(CUBE, _motion(0))])
+    for k in range(20):  # the object's red dims to 45% over 20 frames; the background changes
+        red = (np.array([40, 40, 200]) * (1 - 0.03 * k)).astype(np.uint8)
+        assert tracker.update([_pose(CUBE, _motion(k))], K, W, H,
+                              image=_frame(_motion(k), tuple(int(c) for c in red), rng_seed=k)) == []
+    assert tracker.tracks[1].state == TRACKING
+
+
+def test_colour_signature_and_distance():
+    from runtime.appearance import colour_signature, signature_distance
+
+    img = _frame(_motion(0), (40, 40, 200))
+    cx, cy, side = _centre_side(projected_box(CUBE, np.eye(3), _motion(0), K))
+    a = colour_signature(img, (cx, cy), side)
+    assert a.sum() == pytest.approx(1.0) and signature_distance(a, a) == pytest.approx(0.0, abs=1e-7)
+    assert colour_signature(img, (-500.0, -500.0), 50.0) is None
+    b = colour_signature(_frame(_motion(0), (40, 200, 40)), (cx, cy), side)
+    assert signature_distance(a, b) > 0.9  # no bin in common
+    with pytest.raises(PoselectrError, match="Hellinger"):
+        TrackerConfig(max_appearance=1.5)
