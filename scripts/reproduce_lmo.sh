@@ -5,13 +5,16 @@
 # highlights, camera effects), train the edge preset on crops of those scenes rendered online,
 # starting from the built-in edge model's weights (all but its per-object output layer),
 # evaluate on the held-out test split, export fp32 + int8 and run the parity suite.
-# Training, three stages on 2 CPU cores (--time-budget stops a stage earlier on a slower machine;
+# Training, four stages on 2 CPU cores (--time-budget stops a stage earlier on a slower machine;
 # the same command plus --resume, or RESUME=1 for all, continues exactly):
 #   1. 19 epochs x 600 steps x 32 crops from the built-in edge model, ~125 min;
 #   2. from stage 1's best weights (--init, fresh optimizer), 19 more epochs on new scenes
 #      (--seed 1), ~105 min;
 #   3. from stage 2's best weights, 16 more epochs on new scenes (--seed 2) at lr 2e-4 x 0.9
-#      per epoch, ~112 min.
+#      per epoch, ~112 min;
+#   4. from stage 3's best weights, 16 more epochs on new scenes (--seed 3) at lr 1e-4 x 0.9,
+#      the training scenes rendered with meshes decimated to 4,000 faces (validation and test
+#      images keep the full meshes), ~77 min.
 # LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,14 +35,17 @@ $P train --data data/lmo --preset edge --online 19200 --epochs 19 --steps-per-ep
 $P train --data data/lmo --preset edge --online 19200 --epochs 16 --steps-per-epoch 600 \
   --lr 2e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 \
   --init runs/lmo2/best.pt --seed 2 --time-budget 112 --out runs/lmo3 ${RESUME:+--resume}
-$P eval --checkpoint runs/lmo3/best.pt --data data/lmo --split test --targets test_targets_bop19.json \
-  --out runs/lmo3/eval
+$P train --data data/lmo --preset edge --online 19200 --epochs 16 --steps-per-epoch 600 \
+  --lr 1e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --init runs/lmo3/best.pt --seed 3 --online-max-faces 4000 --time-budget 115 --out runs/lmo4 ${RESUME:+--resume}
+$P eval --checkpoint runs/lmo4/best.pt --data data/lmo --split test --targets test_targets_bop19.json \
+  --out runs/lmo4/eval
 mkdir -p poselectr/assets
-cp runs/lmo3/best.pt poselectr/assets/lmo.pt
+cp runs/lmo4/best.pt poselectr/assets/lmo.pt
 $P export --checkpoint poselectr/assets/lmo.pt --out poselectr/assets/lmo.onnx --dynamic-batch \
   --int8 --calib data/lmo --calib-split train --calib-samples 256
 $P eval --model poselectr/assets/lmo.int8.onnx --data data/lmo --split test \
-  --targets test_targets_bop19.json --out runs/lmo3/eval_int8
+  --targets test_targets_bop19.json --out runs/lmo4/eval_int8
 $P parity --checkpoint poselectr/assets/lmo.pt --onnx poselectr/assets/lmo.onnx \
   --int8 poselectr/assets/lmo.int8.onnx --data data/lmo --split test --limit 800 \
-  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/lmo3/parity
+  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/lmo4/parity
