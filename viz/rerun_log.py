@@ -407,12 +407,14 @@ class RerunLogger:
                 self.rec.log(path2d, rr.LineStrips2D(strips, colors=[colour],
                                                      labels=[f"{track}: {pose_label(pose, obj)}"]))
                 now2d.add(path2d)
+        # flat clears of each entity drawn (Rerun deprecates recursive ones)
         for path in self._live3d.get(track, set()) - now3d:
-            self.rec.log(path, rr.Clear(recursive=True))
+            self.rec.log(path, rr.Clear(recursive=False))
+            self.rec.log(f"{path}/axes", rr.Clear(recursive=False))
         self._live3d[track] = now3d
         if draw2d:
             for path in self._live2d.get(track, set()) - now2d:
-                self.rec.log(path, rr.Clear(recursive=True))
+                self.rec.log(path, rr.Clear(recursive=False))
             self._live2d[track] = now2d
         return names
 

@@ -160,6 +160,8 @@ def test_lost_object_is_cleared_and_reappears(recording) -> None:
     assert sorted(cleared) == [2]
     assert sorted(_column(recording, ent, "Transform3D:translation")) == [0, 1, 3]
     assert sorted(_column(recording, "/world/camera/image/onnx_int8/duck", "Clear:is_recursive")) == [2]
+    # flat clears (recursive ones are deprecated): the pose's axes are cleared as their own entity
+    assert sorted(_column(recording, ent + "/axes", "Clear:is_recursive")) == [2]
 
 
 def test_image_and_camera(recording) -> None:
