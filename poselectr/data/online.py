@@ -15,7 +15,7 @@ Items are seeded: item i is object i % k of scene i // k (with `crops_per_object
 (i // c) % k of scene i // (k c)), and scene s of epoch e is drawn from
 the generator (seed, e, s), so resume stays exact. Consecutive items of one scene reuse its
 render (the trainer feeds an online set in order: every scene is new anyway). The item dict has
-the same keys as `PoseCropDataset`'s.
+the same keys as `PoseCropDataset`'s, plus the coordinate head's targets when `coord_grid` > 0.
 """
 
 from __future__ import annotations

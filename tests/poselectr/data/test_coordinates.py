@@ -72,7 +72,7 @@ def test_other_instances_and_the_frame_border_are_not_the_object():
     assert np.all(coords[2, visible > 0] == 0.5) and np.all(coords[0, visible > 0] < 0)
 
 
-def test_without_coord_grid_no_depth_is_read(monkeypatch):
+def test_without_coord_grid_no_depth_is_read():
     ds = OnlineCropDataset(builtin_objects(["block"]), [1], length=2, K=K, width=320, height=240,
                            objects_per_image=1, augment=False)
     item = ds[0]
