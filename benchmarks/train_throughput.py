@@ -13,6 +13,8 @@ table gives each one's crops/s and its ratio to today's pipeline measured in thi
 * `online-resnet18`: online crops with the ResNet-18 backbone (bf16).
 * `online-lite0-4k`: `online-lite0` with every mesh decimated to 4,000 faces for rendering
   (`--online-max-faces 4000`): for scanned meshes such as LM-O's (12-46k faces each).
+* `online-lite0-coord`: `online-lite0` with the training-only coordinate head (`--coord-weight
+  1`): depth rendered and read back, per-cell targets, the head and its loss.
 
 Usage: python -m benchmarks.train_throughput --data data/synth [--steps 60] [--only NAME,...]
 (run it on an otherwise idle machine: it owns both cores).
@@ -33,6 +35,8 @@ CONFIGS = {
     "online-resnet18": dict(data="online", backbone="resnet18", freeze=0, bf16=True, loss="pm"),
     "online-lite0-4k": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False, loss="pm",
                             max_faces=4000),
+    "online-lite0-coord": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False, loss="pm",
+                               coord=True),
 }
 
 
@@ -46,8 +50,9 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
     from poselectr.data.bop import BopReader
     from poselectr.data.dataset import PoseCropDataset, worker_init_fn
     from poselectr.data.online import OnlineCropDataset, dataset_meshes, scene_distribution
-    from poselectr.losses import point_matching_loss, pose_loss
+    from poselectr.losses import CoordinateLoss, point_matching_loss, pose_loss, stack_symmetries
     from poselectr.models import build_model
+    from poselectr.models.coord_head import CoordinateHead
     from poselectr.symmetry import symmetry_transforms
 
     c = CONFIGS[name]
@@ -66,21 +71,29 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
 
             meshes = [decimate(mesh, c["max_faces"]) for mesh in meshes]
         params, K, w, h, k = scene_distribution(root)
+        coord_grid = 2 * cfg.model.grid_size(before_distill=True) if c.get("coord") else 0
         ds = OnlineCropDataset(meshes, mesh_ids, length=n, K=K, width=w, height=h,
-                               objects_per_image=k, scene=params, crops_per_object=2, seed=0)
+                               objects_per_image=k, scene=params, crops_per_object=2,
+                               coord_grid=coord_grid, seed=0)
     loader = DataLoader(ds, batch_size=bs, shuffle=c["data"] == "png", drop_last=True,
                         num_workers=workers, worker_init_fn=worker_init_fn,
                         multiprocessing_context="spawn" if workers else None,
                         prefetch_factor=4 if workers else None)
     model = build_model(cfg.model)
+    if c.get("coord"):
+        model.coord_head = CoordinateHead(cfg.model.dim, cfg.model.num_objects)
     if c["freeze"]:
         model.backbone.freeze(c["freeze"])
     model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4, fused=True)
     objects = tuple(reader.objects[i].info() for i in ids)
-    pm = point_matching_loss({i: reader.model_points(i, n=1000) for i in ids}, {
-        o: symmetry_transforms(reader.objects[o].symmetries_continuous, reader.objects[o].symmetries_discrete)
-        for o in ids}, {o.obj_id: o.diameter for o in objects}, ids, cfg.model.translation)
+    sym = {o: symmetry_transforms(reader.objects[o].symmetries_continuous, reader.objects[o].symmetries_discrete)
+           for o in ids}
+    diam = {o.obj_id: o.diameter for o in objects}
+    pm = point_matching_loss({i: reader.model_points(i, n=1000) for i in ids}, sym, diam, ids,
+                             cfg.model.translation)
+    coord_fn = (CoordinateLoss(*stack_symmetries(sym, ids), torch.tensor([diam[o] for o in ids]))
+                if c.get("coord") else None)
     model.train()
     t0, data_wait, done = None, 0.0, 0
     it = iter(loader)
@@ -96,12 +109,17 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
         data_wait += time.perf_counter() - tw
         x = batch["image"].contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=c["bf16"]):
-            pred = model(x, batch["obj_index"])
+            if coord_fn is None:
+                pred = model(x, batch["obj_index"])
+            else:
+                pred, dense = model(x, batch["obj_index"], with_coords=True)
         if c["loss"] == "pm":
             loss, _ = pm(pred, batch["target"], batch["R"], batch["t"], batch["obj_index"], batch["K"],
                          batch["box"])
         else:
             loss, _ = pose_loss(pred.float(), batch["target"])
+        if coord_fn is not None:
+            loss = loss + coord_fn(dense, batch["coords"], batch["coord_visible"], batch["obj_index"])[0]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
