@@ -205,6 +205,13 @@ def run(args: argparse.Namespace) -> int:
                    resume=args.resume, threads=args.threads or None,
                    checkpoint_every=args.checkpoint_every, time_budget_s=args.time_budget * 60.0,
                    progress=not args.no_progress, backbone_weights=weights, symmetries=symmetries)
-    print(f"best validation ADD(-S) 0.1d: {result.best_metric:.1f}% after {result.epochs_run} "
-          f"epochs; checkpoints in {args.out}")
+    print(f"{best_summary(result.best_metric, result.history, result.epochs_run)}; checkpoints in {args.out}")
     return 0
+
+
+def best_summary(best_metric: float, history: list[dict], epochs_run: int) -> str:
+    """The closing line's accuracy, naming the epoch best.pt holds (the first best one, as the
+    trainer keeps only strict improvements): "after N epochs" alone read as if the last were it."""
+    scored = [h for h in history if "val_add_or_adds" in h]
+    at = f"epoch {max(scored, key=lambda h: h['val_add_or_adds'])['epoch']} of " if scored else ""
+    return f"best validation ADD(-S) 0.1d: {best_metric:.1f}% ({at}{epochs_run} epochs run)"

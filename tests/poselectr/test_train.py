@@ -28,15 +28,27 @@ def _losses(h):
     return [(e["epoch"], round(e["loss"], 6), round(e["val_rot_err_deg"], 4)) for e in h]
 
 
-def test_train_writes_checkpoints_log_and_curves(small_bop, tmp_path):
+def test_train_writes_checkpoints_log_and_curves(small_bop, tmp_path, capsys):
     out = tmp_path / "run"
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(out)]) == 0
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+    # the summary names the epoch best.pt holds
+    best_epoch = load_checkpoint(out / "best.pt")["epoch"]
+    assert f"(epoch {best_epoch} of 2 epochs run)" in capsys.readouterr().out
     assert (out / "curves.png").stat().st_size > 1000
     model, cfg, ckpt = model_from_checkpoint(out / "best.pt")
     assert cfg.model.num_objects == 3 and [o["obj_id"] for o in ckpt["objects"]] == [1, 2, 3]
     assert not list(out.glob(".*.tmp"))  # no temporary files left behind
+
+
+def test_summary_names_the_epoch_best_pt_holds():
+    from poselectr.commands.train import best_summary
+
+    history = [{"epoch": 1, "val_add_or_adds": 5.0}, {"epoch": 2, "val_add_or_adds": 38.9},
+               {"epoch": 3, "val_add_or_adds": 37.1}, {"epoch": 4, "val_add_or_adds": 38.9}]
+    assert best_summary(38.9, history, 4) == "best validation ADD(-S) 0.1d: 38.9% (epoch 2 of 4 epochs run)"
+    assert best_summary(0.0, [], 0) == "best validation ADD(-S) 0.1d: 0.0% (0 epochs run)"
 
 
 def test_resume_mid_epoch_matches_uninterrupted_run(small_bop, tmp_path):
