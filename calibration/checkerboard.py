@@ -73,6 +73,21 @@ class CalibrationResult:
     rvecs: tuple[np.ndarray, ...] = field(default=(), repr=False)
     tvecs: tuple[np.ndarray, ...] = field(default=(), repr=False)
 
+    def view_spread_deg(self) -> float:
+        """The largest angle between two views' board normals [deg] (0 for one view).
+
+        Zhang's calibration needs the board's plane at different tilts: views whose planes are
+        all parallel (one photograph many times, a board only slid or turned in its plane) fit
+        tightly and still leave the focal length unconstrained, which neither the RMS nor
+        OpenCV's standard deviations show.
+        """
+        import cv2
+
+        normals = np.array([cv2.Rodrigues(np.asarray(r, dtype=np.float64).reshape(3, 1))[0][:, 2]
+                            for r in self.rvecs]).reshape(-1, 3)
+        cos = np.clip(normals @ normals.T, -1.0, 1.0)
+        return float(np.degrees(np.arccos(cos.min()))) if len(normals) else 0.0
+
     def intrinsics(self) -> CameraIntrinsics:
         """The calibrated camera as the runtime's `CameraIntrinsics` (for saving / loading)."""
         return CameraIntrinsics(K=self.K, dist=self.dist, width=self.width, height=self.height)

@@ -108,7 +108,9 @@ def parity_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def save_report(report: dict, out_prefix: Path) -> None:
-    out_prefix.parent.mkdir(parents=True, exist_ok=True)
-    out_prefix.with_suffix(".json").write_text(json.dumps(report, indent=1))
-    out_prefix.with_suffix(".md").write_text(parity_markdown(report))
+def save_report(report: dict, out_prefix: Path, markdown: str | None = None) -> None:
+    """OUT.json and OUT.md (`parity_markdown` unless `markdown` is given), each atomically."""
+    from runtime.output_paths import write_text_atomic
+
+    write_text_atomic(out_prefix.with_suffix(".json"), json.dumps(report, indent=1))
+    write_text_atomic(out_prefix.with_suffix(".md"), parity_markdown(report) if markdown is None else markdown)

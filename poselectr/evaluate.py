@@ -270,12 +270,26 @@ def plot_accuracy_curves(summary: dict, objects: list[ObjectInfo], path: str | P
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
+def save_figure(fig, path: str | Path) -> None:
+    """A matplotlib figure as an image at `path` (format from the suffix), written atomically."""
+    import io
+
+    from runtime.model_file import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png")
+    atomic_write_bytes(Path(path), lambda f: f.write(buf.getvalue()))
+
+
 def save_summary(summary: dict, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(summary, indent=1))
+    """`summary` as JSON at `path`, written atomically."""
+    from runtime.output_paths import write_text_atomic
+
+    write_text_atomic(path, json.dumps(summary, indent=1))
 
 
 def _np(x) -> np.ndarray:

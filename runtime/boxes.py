@@ -96,7 +96,7 @@ class BoxSchedule:
             dets = [_detection(e, f"{path}, frame {key!r}, item {i}") for i, e in enumerate(entries)]
             if key == "*":
                 default = dets
-            elif key.isdigit():
+            elif key.isascii() and key.isdigit():  # "²" is a digit to str.isdigit, not to int()
                 per_frame[int(key)] = dets
             else:
                 raise BoxesError(f"{path}: key {key!r} is neither a frame index nor \"*\"")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import numbers
 import re
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -261,18 +262,30 @@ def save_opencv(intrinsics: CameraIntrinsics, path: str | Path) -> None:
     """Write intrinsics as OpenCV FileStorage (format from the suffix: .yaml/.yml, .xml, .json)."""
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    if not fs.isOpened():
-        raise IntrinsicsError(f"cannot write {path}")
+    from runtime.model_file import atomic_write_bytes
+
+    path = Path(path)
+    # FileStorage picks the format from the name and only writes to a name; it writes into a
+    # private temporary folder, whose file then replaces `path` in one atomic write
+    with tempfile.TemporaryDirectory(prefix=".intrinsics.") as tmp:
+        scratch = Path(tmp) / f"intrinsics{path.suffix}"
+        fs = cv2.FileStorage(str(scratch), cv2.FILE_STORAGE_WRITE)
+        if not fs.isOpened():
+            raise IntrinsicsError(f"cannot write {path}: OpenCV writes .yaml, .yml, .xml or .json")
+        try:
+            fs.write("image_width", int(intrinsics.width))
+            fs.write("image_height", int(intrinsics.height))
+            fs.write("camera_matrix", np.asarray(intrinsics.K, dtype=np.float64))
+            # OpenCV's own calibration writes the distortion as a row vector; keep that shape.
+            dist = intrinsics.dist if intrinsics.dist.size else np.zeros(5)
+            fs.write("distortion_coefficients", dist.reshape(1, -1))
+        finally:
+            fs.release()
+        data = scratch.read_bytes()
     try:
-        fs.write("image_width", int(intrinsics.width))
-        fs.write("image_height", int(intrinsics.height))
-        fs.write("camera_matrix", np.asarray(intrinsics.K, dtype=np.float64))
-        # OpenCV's own calibration writes the distortion as a row vector; keep that shape.
-        dist = intrinsics.dist if intrinsics.dist.size else np.zeros(5)
-        fs.write("distortion_coefficients", dist.reshape(1, -1))
-    finally:
-        fs.release()
+        atomic_write_bytes(path, lambda f: f.write(data))
+    except OSError as e:
+        raise IntrinsicsError(f"cannot write {path} ({e.strerror})") from None
 
 
 # --- ROS camera_info YAML -----------------------------------------------------------------------
@@ -321,8 +334,9 @@ def load_bop(
             raise IntrinsicsError(f"{path}: cam_K must be 9 numbers: {e}") from None
         if len(Ks) > 1:
             raise IntrinsicsError(
-                f"{path}: its {len(entries)} images use {len(Ks)} different camera matrices; "
-                "say which image with image_id"
+                f"{path}: its {len(entries)} images use {len(Ks)} different camera matrices, so "
+                "no one of them is the camera's; pass the dataset's camera.json, a scene_camera.json "
+                "whose images share one cam_K, or (from Python) load_bop(path, image_id=N)"
             )
         entry = next(iter(entries.values()))
     if image_size is None:
@@ -339,6 +353,11 @@ def load_bop(
 
 def _bop_intrinsics(path: Path, K, w, h) -> CameraIntrinsics:
     try:
-        return CameraIntrinsics(K=np.asarray(K, dtype=np.float64), width=w, height=h)
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise IntrinsicsError(f"{path}: fx, fy, cx and cy (or cam_K) must be numbers, got "
+                              f"{K}") from None
+    try:
+        return CameraIntrinsics(K=K, width=w, height=h)
     except (TypeError, ValueError) as e:
         raise IntrinsicsError(f"{path}: {e}") from None

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.intrinsics import CameraIntrinsics, IntrinsicsError, _cv_detail, _read_text
+from runtime.output_paths import write_text_atomic
 
 _ROS_MODELS = {"plumb_bob": (5,), "rational_polynomial": (8,)}
 _ROS_LAYOUT = ("a ROS camera_info file is `key: value` lines with camera_matrix and "
@@ -73,8 +74,7 @@ def save_ros_yaml(intrinsics: CameraIntrinsics, path: str | Path, camera_name: s
         )
     dist = np.zeros(n)
     dist[: d.size] = d
-    if not re.fullmatch(r"[A-Za-z0-9_./-]+", camera_name):
-        raise IntrinsicsError(f"camera name {camera_name!r} must be letters, digits, _ . / -")
+    check_camera_name(camera_name)
     P = np.hstack([intrinsics.K, np.zeros((3, 1))])
 
     def mat(name: str, m: np.ndarray) -> str:
@@ -92,7 +92,14 @@ def save_ros_yaml(intrinsics: CameraIntrinsics, path: str | Path, camera_name: s
         + mat("rectification_matrix", np.eye(3))
         + mat("projection_matrix", P)
     )
-    Path(path).write_text(text, encoding="utf-8")
+    write_text_atomic(path, text)
+
+
+def check_camera_name(camera_name: str) -> None:
+    """Raise IntrinsicsError unless `camera_name` is a ROS camera_info name (letters, digits,
+    _ . / -), so a caller can refuse it before the work whose result it names."""
+    if not re.fullmatch(r"[A-Za-z0-9_./-]+", camera_name):
+        raise IntrinsicsError(f"camera name {camera_name!r} must be letters, digits, _ . / -")
 
 
 def _read_yaml(text: str, path: Path):

@@ -84,8 +84,8 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.max_appearance <= 1.0:
-            raise PoselectrError(f"max_appearance is a Hellinger distance in [0, 1] (0: no check), "
-                                 f"got {self.max_appearance}")
+            raise PoselectrError(f"max_appearance (--track-appearance) is a Hellinger distance in [0, 1] "
+                                 f"(0: no check), got {self.max_appearance}")
         if not 0.0 <= self.appearance_rate <= 1.0:
             raise PoselectrError(f"appearance_rate is a fraction in [0, 1], got {self.appearance_rate}")
         if not self.min_separation >= 0:

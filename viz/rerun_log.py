@@ -197,13 +197,25 @@ class RerunLogger:
         bp = self._blueprint() if blueprint else None
         if kind == "save":
             path = Path(arg)
+            if path.is_dir():
+                raise RerunModeError(f"cannot save the recording: {path} is a folder; give a file "
+                                     f"path such as save:{path / 'poses.rrd'}")
             if not path.parent.is_dir():
                 raise RerunModeError(f"cannot save the recording: folder {path.parent} does not exist")
-            self.rec.save(path, default_blueprint=bp)
+            try:
+                self.rec.save(path, default_blueprint=bp)
+            except RuntimeError as e:  # permissions, a full disk: rerun's own words, one line
+                raise RerunModeError(f"cannot save the recording to {path}: {str(e).splitlines()[0]}") from None
         elif kind == "spawn":
             self.rec.spawn(memory_limit=spawn_memory_limit, default_blueprint=bp)
         else:
-            self.rec.connect_grpc(arg or DEFAULT_CONNECT_URL, default_blueprint=bp)
+            url = arg or DEFAULT_CONNECT_URL
+            try:
+                self.rec.connect_grpc(url, default_blueprint=bp)
+            except RuntimeError as e:
+                raise RerunModeError(f"cannot connect to the Rerun viewer at {url!r} "
+                                     f"({str(e).splitlines()[0]}); pass connect:rerun+http://HOST:9876/proxy "
+                                     "or connect alone for the local viewer") from None
         # Tell the 3D view that the world is a camera frame (y down), so "up" looks right.
         self.rec.log("world", rr.ViewCoordinates.RDF, static=True)
 

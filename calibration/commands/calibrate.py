@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 HELP = "calibrate a camera (intrinsics + distortion) from checkerboard photographs"
 
@@ -10,6 +11,12 @@ FORMATS = ("opencv", "ros")
 # Above this the corners were found but the model does not fit them: motion blur, a board that
 # is not flat, or the wrong --board. Warn rather than fail; the user judges.
 RMS_WARN_PX = 1.0
+# Above this relative standard deviation of fx or fy, the views did not constrain the focal
+# length (near-identical views, all fronto-parallel): the fit can be tight and still wrong.
+FOCAL_STD_WARN = 0.02
+# Below this largest angle between two views' board normals, the views are all alike (one
+# photograph many times, a board never tilted): OpenCV can fit them tightly with any fx.
+VIEW_SPREAD_WARN_DEG = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,18 +40,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from calibration.checkerboard import CalibrationError, calibrate_folder, parse_board
     from runtime.intrinsics import save_opencv
-    from runtime.ros_camera import save_ros_yaml
+    from runtime.output_paths import check_output_file
+    from runtime.ros_camera import check_camera_name, save_ros_yaml
 
     board = parse_board(args.board)
-    if not args.square_mm > 0:
-        raise CalibrationError(f"--square-mm must be positive, got {args.square_mm}")
-    out = Path(args.out)
-    if not out.parent.is_dir():
-        raise CalibrationError(f"output folder {out.parent} does not exist")
+    if not (math.isfinite(args.square_mm) and args.square_mm > 0):
+        raise CalibrationError(f"--square-mm must be a finite positive length, got {args.square_mm}")
+    if args.min_images < 1:
+        raise CalibrationError(f"--min-images takes a count >= 1, got {args.min_images}")
+    # everything that would refuse the result is checked before the calibration runs
+    suffixes = (".yaml", ".yml") if args.format == "ros" else (".yaml", ".yml", ".xml", ".json")
+    out = check_output_file(args.out, "--out", suffixes)
+    if args.format == "ros":
+        check_camera_name(args.camera_name)
     result = calibrate_folder(
         args.images, board, args.square_mm / 1000.0,
         min_images=args.min_images, fix_k3=not args.k3,
@@ -54,6 +65,16 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"warning: reprojection RMS {result.rms:.2f} px is high; check --board, the board's "
             "flatness and blur, and drop the worst images listed above"
+        )
+    fx, fy = result.K[0, 0], result.K[1, 1]
+    uncertain = max(result.std_intrinsics[0] / fx, result.std_intrinsics[1] / fy)
+    spread = result.view_spread_deg()
+    if uncertain > FOCAL_STD_WARN or spread < VIEW_SPREAD_WARN_DEG:
+        print(
+            f"warning: the focal length is not constrained (uncertain by {100 * uncertain:.1f}%; "
+            f"the board's tilts differ by {spread:.0f} deg at most): the views are too "
+            "alike; photograph the board tilted in different directions and in every part of "
+            "the image"
         )
     intr = result.intrinsics()
     if args.format == "ros":

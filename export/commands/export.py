@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--calib crops need (default, faster in ONNX Runtime) or TopK sort")
     p.add_argument("--calib", type=Path, help="calibration set folder, or a BOP dataset root")
     p.add_argument("--calib-split", default="train", help="split of a BOP --calib dataset")
-    p.add_argument("--calib-samples", type=int, default=256)
+    p.add_argument("--calib-samples", type=int, default=256, help="calibration crops (0: all)")
     p.add_argument("--calib-method", default="minmax", choices=["minmax", "percentile", "entropy"])
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "
@@ -74,7 +74,8 @@ def runtime_crops(root: Path, split: str, meta, samples: int, seed: int = 0):
     inst = [i for i in reader.instances(split) if i.obj_id in ids]
     if not inst:
         raise PoselectrError(f"{root}/{split} has no instances of the model's objects {ids}")
-    pick = np.random.default_rng(seed).choice(len(inst), size=min(samples, len(inst)), replace=False)
+    n = min(samples, len(inst)) if samples else len(inst)
+    pick = np.random.default_rng(seed).choice(len(inst), size=n, replace=False)
     pre = Preprocessor(meta, None, undistort=False)
     images, idx = [], []
     for k in sorted(pick):
@@ -86,6 +87,33 @@ def runtime_crops(root: Path, split: str, meta, samples: int, seed: int = 0):
     return np.stack(images).astype(np.float32), np.array(idx, dtype=np.int64)
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse contradictory or out-of-range flags before any export work (and before --out is
+    overwritten).
+
+    Raises:
+        PoselectrError: naming the flag and what it takes.
+    """
+    from runtime.errors import PoselectrError
+    from runtime.output_paths import check_output_file
+
+    check_output_file(args.out, "--out", (".onnx",))
+    if args.int8 and args.calib is None:
+        raise PoselectrError("--int8 needs --calib (a calibration set folder or a BOP root)")
+    if args.calib_samples < 0:
+        raise PoselectrError(f"--calib-samples takes a count >= 1 (0: every crop of a calibration "
+                             f"set folder), got {args.calib_samples}")
+    budgets = [f for f, v in (("--max-add-drop", args.max_add_drop), ("--max-drift-mm", args.max_drift_mm))
+               if v is not None]
+    if len(budgets) == 2:
+        raise PoselectrError("pass one budget: --max-add-drop (accuracy points) or "
+                             "--max-drift-mm (pose drift against fp32)")
+    if budgets and not args.int8:
+        raise PoselectrError(f"{budgets[0]} is a budget for the int8 file: add --int8 (and --calib)")
+    if args.val_samples < 1:
+        raise PoselectrError(f"--val-samples takes a count >= 1, got {args.val_samples}")
+
+
 def run(args: argparse.Namespace) -> int:
     import time
     from dataclasses import asdict, replace
@@ -93,15 +121,13 @@ def run(args: argparse.Namespace) -> int:
     from export.onnx_export import export_onnx
     from poselectr.checkpoint import model_from_checkpoint, model_metadata
     from poselectr.evaluate import objects_from_checkpoint
-    from runtime.errors import PoselectrError
     from runtime.model_file import atomic_write_bytes, read_metadata, set_metadata, write_model
 
+    check_arguments(args)
     t0 = time.perf_counter()
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     objects = objects_from_checkpoint(ckpt)
     meta = model_metadata(cfg, objects)
-    if args.int8 and args.calib is None:
-        raise PoselectrError("--int8 needs --calib (a calibration set folder or a BOP root)")
     calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
              if args.calib is not None else None)
     info = export_onnx(model, meta, args.out, opset=args.opset, dynamic_batch=args.dynamic_batch,
@@ -124,9 +150,6 @@ def run(args: argparse.Namespace) -> int:
         set_metadata(proto, meta)
         write_model(proto, args.out)
         out8 = int8_path(args.out)
-        if args.max_add_drop is not None and args.max_drift_mm is not None:
-            raise PoselectrError("pass one budget: --max-add-drop (accuracy points) or "
-                                 "--max-drift-mm (pose drift against fp32)")
         if args.max_add_drop is not None or args.max_drift_mm is not None:
             from export.accuracy_aware import quantize_with_accuracy_control
 

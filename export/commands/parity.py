@@ -133,11 +133,13 @@ def target_markdown(report: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
     from export.parity import Gates, parity_markdown, save_report
     from runtime.errors import PoselectrError
+    from runtime.output_paths import check_output_file
 
+    # the reports are written after minutes of inference (emulated aarch64: many): check now
+    check_output_file(args.out.with_suffix(".json"), "--out")
+    check_output_file(args.out.with_suffix(".md"), "--out")
     if args.target != "host":
         gates = Gates(1.0 if args.max_add_drop is None else args.max_add_drop,
                       1.0 if args.max_drift_mm is None else args.max_drift_mm, drift_int8=True)
@@ -146,9 +148,7 @@ def run(args: argparse.Namespace) -> int:
                                args.target, args.threads, args.batch_size, args.targets, args.detections)
         text = target_markdown(report)
         print(text)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.with_suffix(".json").write_text(json.dumps(report, indent=1))
-        args.out.with_suffix(".md").write_text(text)
+        save_report(report, args.out, text)
         print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")
         return 0 if report["passed"] else 1
     if args.checkpoint is None or args.onnx is None:

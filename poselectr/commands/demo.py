@@ -50,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from poselectr.synth.objects import builtin_objects
     from runtime.errors import PoselectrError
     from runtime.metrics import pose_error
+    from runtime.output_paths import check_output_file
     from runtime.pipeline import PosePipeline
     from runtime.postprocess import Pose
     from runtime.session import open_session
@@ -57,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.model.is_file():
         raise PoselectrError(f"model {args.model} not found; pass --model, or export one with "
                              "`poselectr export` (the shipped model lives in poselectr/assets/)")
+    if args.frames < 1 or args.objects < 1:
+        raise PoselectrError(f"--frames and --objects take counts >= 1 (got {args.frames} and "
+                             f"{args.objects})")
+    if args.overlay is not None:  # checked now: it is written after the whole run
+        check_output_file(args.overlay, "--overlay", (".png", ".jpg", ".jpeg"))
     session = open_session(args.model, args.backend, threads=args.threads)
     meta = session.metadata
     by_name = {o.name: o for o in builtin_objects()}
@@ -161,7 +167,12 @@ def run(args: argparse.Namespace) -> int:
     if overlay_frames:
         import cv2
 
-        cv2.imwrite(str(args.overlay), np.concatenate(overlay_frames, axis=1))
+        from runtime.model_file import atomic_write_bytes
+
+        ok, data = cv2.imencode(args.overlay.suffix.lower(), np.concatenate(overlay_frames, axis=1))
+        if not ok:
+            raise PoselectrError(f"--overlay: OpenCV could not encode {args.overlay.suffix} images")
+        atomic_write_bytes(args.overlay, lambda f: f.write(data.tobytes()))
         print(f"saved {args.overlay}")
     return 0 if len(e) else 1
 

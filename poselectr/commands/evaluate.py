@@ -64,7 +64,13 @@ def run(args: argparse.Namespace) -> int:
 
     from poselectr.evaluate import markdown_table, plot_accuracy_curves, save_summary
     from runtime.metrics import write_bop_csv
+    from runtime.output_paths import check_output_file, check_output_folder, write_text_atomic
 
+    # checked now: they are written after the evaluation, which may take minutes
+    if args.out:
+        check_output_folder(args.out, "--out")
+    if args.bop_csv:
+        check_output_file(args.bop_csv, "--bop-csv", (".csv",))
     torch.set_num_threads(args.threads)
     common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,
                   detections=args.detections)
@@ -81,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         save_summary(summary, args.out / "eval.json")
-        (args.out / "eval.md").write_text(table)
+        write_text_atomic(args.out / "eval.md", table)
         plot_accuracy_curves(summary, list(objects), args.out / "accuracy_vs_threshold.png")
         print(f"wrote {args.out}/eval.json (mean.add_or_adds: mean ADD(-S) {args.k}d [%]), eval.md, "
               f"accuracy_vs_threshold.png")

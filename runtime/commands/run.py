@@ -12,6 +12,7 @@ import importlib
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 HELP = "run an exported .onnx model on a camera, video, image folder or stream"
@@ -142,6 +143,7 @@ class _VideoSink:
         if self.writer is None:
             fourcc = "MJPG" if self.path.lower().endswith(".avi") else "mp4v"
             h, w = image.shape[:2]
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
             self.writer = cv2.VideoWriter(self.path, cv2.VideoWriter_fourcc(*fourcc), self.fps, (w, h))
             if not self.writer.isOpened():
                 raise PoselectrError(f"--save-video: cannot write {self.path} (use .mp4 or .avi)")
@@ -213,6 +215,10 @@ def run(args: argparse.Namespace) -> int:
         except ImageSizeUnknownError:
             pass  # BOP scene_camera.json: the first frame tells the size (checked there)
 
+    if args.save_video:  # before the camera opens: a bad path found after the run loses it
+        from runtime.output_paths import check_output_file
+
+        check_output_file(args.save_video, "--save-video", (".mp4", ".avi"))
     # viz is optional: import it (and fail with the install hint) before any frame is read
     draw = None
     if args.show or args.save_video:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -18,6 +20,7 @@ from calibration.checkerboard import (
     parse_board,
 )
 from calibration.commands import calibrate as calib_cli
+from runtime.errors import PoselectrError
 from runtime.intrinsics import CameraIntrinsics
 
 W, H = 640, 480
@@ -223,10 +226,45 @@ def test_cli_user_errors(clean_views: Path, tmp_path: Path) -> None:
         _cli(base + ["--board", "nine", "--square-mm", "25"])
     with pytest.raises(CalibrationError, match="positive"):
         _cli(base + ["--board", "9x6", "--square-mm", "0"])
-    with pytest.raises(CalibrationError, match="does not exist"):
-        _cli(["--images", str(clean_views), "--out", str(tmp_path / "no" / "cam.yaml"),
-              "--board", "9x6", "--square-mm", "25"])
+    with pytest.raises(CalibrationError, match="finite positive"):
+        _cli(base + ["--board", "9x6", "--square-mm", "inf"])
     # A board larger than the printed one is found in no image: every image is listed.
     with pytest.raises(CalibrationError, match="only 0 of 10") as e:
         _cli(base + ["--board", "10x7", "--square-mm", "25"])
     assert "view_09.png: no complete 10x7 board found" in str(e.value)
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--min-images", "0"], "--min-images takes a count >= 1"),
+    (["--out", "{tmp}"], "is a folder; give a file path"),
+    (["--out", "{tmp}/cam.txt"], "ending in .yaml or .yml or .xml or .json"),
+    (["--out", "{tmp}/cam.json", "--format", "ros"], "ending in .yaml or .yml"),
+    (["--format", "ros", "--camera-name", "my cam"], "camera name 'my cam' must be"),
+])
+def test_cli_refuses_what_would_lose_the_result_before_calibrating(
+    clean_views: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, flags: list[str], words: str
+) -> None:
+    import calibration.checkerboard
+
+    def too_late(*a, **k):
+        raise AssertionError("calibrated before the flags were checked")
+
+    monkeypatch.setattr(calibration.checkerboard, "calibrate_folder", too_late)
+    argv = ["--images", str(clean_views), "--board", "9x6", "--square-mm", "25",
+            "--out", str(tmp_path / "cam.yaml"), *[f.format(tmp=tmp_path) for f in flags]]
+    with pytest.raises(PoselectrError, match=re.escape(words)):
+        _cli(argv)
+
+
+def test_cli_warns_when_the_views_do_not_fix_the_focal_length(
+    clean_views: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    same = tmp_path / "same"
+    same.mkdir()
+    for i in range(5):  # one photograph five times: a tight fit that says nothing about fx
+        shutil.copy(clean_views / "view_00.png", same / f"copy_{i}.png")
+    out = tmp_path / "new" / "cam.yaml"  # a missing folder is made
+    assert _cli(["--images", str(same), "--board", "9x6", "--square-mm", "25", "--out", str(out)]) == 0
+    assert "the focal length is not constrained" in capsys.readouterr().out and out.is_file()
+    assert _cli(["--images", str(clean_views), "--board", "9x6", "--square-mm", "25", "--out", str(out)]) == 0
+    assert "not constrained" not in capsys.readouterr().out

@@ -172,3 +172,29 @@ def test_percentile_and_entropy_clip_the_tails_minmax_keeps(exported, tmp_path):
         assert sum(scales[method][k] < 0.9 * scales["minmax"][k] for k in common) >= len(common) // 4, method
     with pytest.raises(PoselectrError, match="unknown calibration method"):
         quantize_int8(path, tmp_path / "x.onnx", imgs, idx, "kl")
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--int8", "--calib", "c", "--calib-samples", "-5"], "--calib-samples takes a count"),
+    (["--int8", "--calib", "c", "--max-add-drop", "1", "--max-drift-mm", "1"], "pass one budget"),
+    (["--max-drift-mm", "1"], "--max-drift-mm is a budget for the int8 file: add --int8"),
+    (["--int8"], "--int8 needs --calib"),
+    (["--int8", "--calib", "c", "--max-add-drop", "1", "--val-samples", "0"], "--val-samples takes"),
+])
+def test_export_flags_are_checked_before_out_is_touched(tmp_path, capsys, flags, words):
+    from poselectr.cli import main
+
+    out = tmp_path / "m.onnx"
+    out.write_bytes(b"the model a user already has")
+    # the checkpoint is never read: the flags are refused first
+    assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(out), *flags]) == 2
+    assert words in capsys.readouterr().err
+    assert out.read_bytes() == b"the model a user already has"
+
+
+def test_export_out_must_be_an_onnx_file_path(tmp_path, capsys):
+    from poselectr.cli import main
+
+    for out, words in [(tmp_path, "is a folder; give a file path"), (tmp_path / "m.pt", "ending in .onnx")]:
+        assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
+        assert words in capsys.readouterr().err

@@ -39,6 +39,22 @@ def test_demo_refuses_unknown_objects_and_missing_model(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
+def test_demo_refuses_bad_counts_and_overlay_paths_before_it_runs(tmp_path, capsys):
+    model = str(_model(tmp_path, ["block"]))
+    for flags, words in [(["--frames", "0"], "--frames and --objects take counts >= 1"),
+                         (["--objects", "-1"], "--frames and --objects take counts >= 1"),
+                         (["--overlay", str(tmp_path)], "is a folder; give a file path"),
+                         (["--overlay", str(tmp_path / "strip.xyz")], "ending in .png or .jpg"),
+                         (["--overlay", str(tmp_path / "m.onnx" / "s.png")], "is a file, so no folder")]:
+        assert main(["demo", "--model", model, "--no-rerun", *flags]) == 2, flags
+        err = capsys.readouterr()
+        assert words in err.err and "frame " not in err.out, flags
+    # a missing folder is made, as for every other output
+    assert main(["demo", "--model", model, "--no-rerun", "-q", "--frames", "1",
+                 "--overlay", str(tmp_path / "new" / "strip.jpg")]) == 0
+    assert (tmp_path / "new" / "strip.jpg").stat().st_size > 1000
+
+
 def test_demo_track_scores_lost_objects_as_misses(tmp_path, capsys):
     model = _model(tmp_path, ["block", "can"])
     assert main(["demo", "--model", str(model), "--frames", "4", "--track", "--rrd",

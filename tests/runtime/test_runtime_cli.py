@@ -139,7 +139,7 @@ def test_track_appearance_reaches_the_tracker_with_the_frames(setup, monkeypatch
     rc = run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
                   "--box", "1," + ",".join(str(v) for v in BOX1), "-q", "--track-appearance", "0.3"])
     assert rc == 0 and seen and all(a == 0.3 and shape is not None and shape[2] == 3 for a, shape in seen)
-    with pytest.raises(PoselectrError, match="Hellinger distance in"):
+    with pytest.raises(PoselectrError, match=r"--track-appearance\) is a Hellinger distance in"):
         run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
                  "--box", "1," + ",".join(str(v) for v in BOX1), "-q", "--track-appearance", "2"])
 
@@ -214,7 +214,7 @@ def test_missing_rerun_sdk_names_the_extra(setup, monkeypatch):
 
 def test_save_video_with_overlay(setup):
     pytest.importorskip("viz.overlay")
-    video = setup["tmp"] / "out.avi"
+    video = setup["tmp"] / "videos" / "out.avi"  # its folder is made
     assert run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
                     "--box", "1," + ",".join(str(v) for v in BOX1), "--save-video", str(video), "-q"]) == 0
     cap = cv2.VideoCapture(str(video))
@@ -274,3 +274,16 @@ def test_wired_into_poselectr_cli(setup, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"error: model file {setup['tmp'] / 'missing.onnx'} does not exist"]
+
+
+@pytest.mark.parametrize("name, words", [("o.mkv", "ending in .mp4 or .avi"), ("", "is a folder")])
+def test_save_video_path_is_refused_before_the_source_opens(setup, monkeypatch, name, words):
+    import runtime.sources
+
+    def no_source(*a, **k):
+        raise AssertionError("the source was opened before the output path was checked")
+
+    monkeypatch.setattr(runtime.sources, "open_source", no_source)
+    with pytest.raises(PoselectrError, match=words):
+        run_cli(["--model", setup["model"], "--source", setup["frames"], "--intrinsics", setup["cam"],
+                 "--box", "1,0,0,50,50", "--save-video", str(setup["tmp"] / name)])

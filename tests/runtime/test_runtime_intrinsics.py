@@ -231,7 +231,7 @@ def test_bop_scene_camera(tmp_path):
     with pytest.raises(IntrinsicsError, match="does not record the image size"):
         load_bop(path)
     path.write_text(json.dumps({"0": entry, "1": other}))
-    with pytest.raises(IntrinsicsError, match="2 different camera matrices"):
+    with pytest.raises(IntrinsicsError, match="2 different camera matrices.*pass the dataset's camera.json"):
         load_bop(path, image_size=(640, 480))
     np.testing.assert_array_equal(load_bop(path, image_id=1, image_size=(640, 480)).K[0, 0], 2 * K[0, 0])
     with pytest.raises(IntrinsicsError, match="no entry for image 7"):
@@ -257,3 +257,10 @@ def test_load_errors(tmp_path):
     binary.write_bytes(b"\xff\xfe\x00binary")
     with pytest.raises(IntrinsicsError, match="not a text file"):
         CameraIntrinsics.load(binary)
+
+
+def test_bop_camera_json_with_a_word_for_a_number_names_the_fields(tmp_path):
+    path = tmp_path / "camera.json"
+    path.write_text(json.dumps({"fx": "a", "fy": 500, "cx": 320, "cy": 240, "width": 640, "height": 480}))
+    with pytest.raises(IntrinsicsError, match="fx, fy, cx and cy .* must be numbers"):
+        load_bop(path)

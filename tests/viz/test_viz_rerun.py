@@ -254,6 +254,10 @@ def test_modes_and_errors(tmp_path: Path) -> None:
             parse_mode(bad)
     with pytest.raises(RerunModeError, match="does not exist"):
         RerunLogger(f"save:{tmp_path / 'missing' / 'a.rrd'}")
+    with pytest.raises(RerunModeError, match="is a folder; give a file path"):
+        RerunLogger(f"save:{tmp_path}")
+    with pytest.raises(RerunModeError, match="cannot connect to the Rerun viewer at 'garbage'"):
+        RerunLogger("connect:garbage")
     with pytest.raises(RerunModeError, match="max_fps"):
         RerunLogger(f"save:{tmp_path / 'a.rrd'}", max_fps=0)
     with RerunLogger(f"save:{tmp_path / 'b.rrd'}") as log:
