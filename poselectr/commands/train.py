@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", default="full", choices=sorted(VARIANTS))
     p.add_argument("--out", type=Path, default=Path("runs/edge"))
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start a new run in an OUT that holds one (its checkpoints are replaced)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
@@ -130,8 +132,15 @@ def run(args: argparse.Namespace) -> int:
     from poselectr.symmetry import symmetry_transforms
     from poselectr.train import train
     from runtime.errors import PoselectrError
+    from runtime.output_paths import check_output_folder
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    check_output_folder(args.out, "--out")
+    held = [n for n in ("last.pt", "best.pt") if (args.out / n).is_file()]
+    if held and not args.resume and not args.overwrite:
+        # a fresh run's first epoch always "improves" on nothing: it would replace best.pt
+        raise PoselectrError(f"--out {args.out} already holds a run ({', '.join(held)}); pass "
+                             "--resume to continue it, a new --out, or --overwrite to start it again")
     reader = BopReader(args.data)
     obj_ids = reader.obj_ids
     cfg = build_config(args, len(obj_ids))

@@ -65,6 +65,22 @@ def test_resume_mid_epoch_matches_uninterrupted_run(small_bop, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_finished_run_is_not_overwritten_without_asking(small_bop, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out), "--epochs", "1"]) == 0
+    best = (out / "best.pt").read_bytes()
+    capsys.readouterr()
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out), "--epochs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "already holds a run (last.pt, best.pt); pass --resume" in err and "--overwrite" in err
+    assert (out / "best.pt").read_bytes() == best
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out), "--epochs", "1", "--overwrite",
+                 "--seed", "5"]) == 0
+    assert (out / "best.pt").read_bytes() != best
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(out / "best.pt")]) == 2
+    assert "is a file; give a folder" in capsys.readouterr().err
+
+
 def test_resume_without_checkpoint_and_bad_checkpoint_are_clear(small_bop, tmp_path, capsys):
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(tmp_path / "x"), "--resume"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
