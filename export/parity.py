@@ -50,6 +50,39 @@ def drift(reference: list[PoseRecord], other: list[PoseRecord],
     return rows
 
 
+def flips(reference: dict, other: dict, objects, k: float = 0.1) -> dict:
+    """Crops that cross the ADD(-S) k*d threshold between two backends, and what that says.
+
+    A mean accuracy change is the net of crops lost (right under `reference`, wrong under
+    `other`) and gained (the reverse). With a few millimetres of drift both happen near the
+    threshold, so on a few hundred crops the net moves by a point or two by chance: the paired
+    95% interval (per object a difference of paired proportions, the mean over objects as the
+    accuracy is) says whether a change is resolved by this many crops.
+
+    Args:
+        reference, other: `poselectr.evaluate.score` summaries of the same instances, same order.
+        objects: the model's objects (diameters [m]).
+
+    Returns:
+        {"lost": crops, "gained": crops, "change_ci95": [low, high] accuracy points}.
+    """
+    diam = {o.obj_id: o.diameter for o in objects}
+    lost = gained = 0
+    diffs, variances = [], []  # per object: net change, variance of it (fractions)
+    for obj_id, e_ref in reference["errors"].items():
+        a = np.asarray(e_ref) < k * diam[obj_id]
+        b = np.asarray(other["errors"][obj_id]) < k * diam[obj_id]
+        n = max(len(a), 1)
+        n_lost, n_gained = int(np.sum(a & ~b)), int(np.sum(~a & b))
+        lost, gained = lost + n_lost, gained + n_gained
+        diffs.append((n_gained - n_lost) / n)
+        variances.append(((n_lost + n_gained) / n - diffs[-1] ** 2) / n)
+    m = max(len(diffs), 1)
+    change = 100.0 * float(np.sum(diffs)) / m
+    half = 100.0 * 1.96 * float(np.sqrt(np.sum(variances))) / m
+    return {"lost": lost, "gained": gained, "change_ci95": [change - half, change + half]}
+
+
 def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, objects,
                points: dict[int, np.ndarray], gates: Gates, rotation: str = "egocentric") -> dict:
     """Run every backend on the same crops; the first backend is the reference (PyTorch).
@@ -71,6 +104,7 @@ def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, obj
         entry["accuracy_change"] = entry["mean_accuracy"] - summaries[ref]["mean"]["add_or_adds"]
         if n != ref:
             entry["drift"] = drift(records[ref], records[n], points)
+            entry["flips"] = flips(summaries[ref], summaries[n], objects)
         report["backends"][n] = entry
     for n in names[1:]:
         e = report["backends"][n]
@@ -103,6 +137,13 @@ def parity_markdown(report: dict) -> str:
         d = report["backends"][n]["drift"]["all"]
         lines.append(f"| {n} | {d['add_mm_mean']:.4f} | {d['add_mm_p95']:.4f} | {d['add_mm_max']:.4f}"
                      f" | {d['rot_deg_mean']:.4f} | {d['trans_mm_mean']:.4f} |")
+    lines.append("")
+    for n in names[1:]:
+        f = report["backends"][n].get("flips")
+        if f:
+            lo, hi = f["change_ci95"]
+            lines.append(f"- {n}: {f['lost']} crops lost, {f['gained']} gained against "
+                         f"{report['reference']}; accuracy change 95% interval [{lo:+.1f}, {hi:+.1f}] points")
     if report["gates"]:
         lines += ["", *[f"- {'PASS' if ok else 'FAIL'}: {g}" for g, ok in report["gates"].items()]]
     return "\n".join(lines) + "\n"

@@ -52,6 +52,7 @@ def test_gates_pass_a_faithful_backend_and_fail_a_drifting_one():
     assert b["pytorch"]["mean_accuracy"] == 100.0
     assert b["onnx_fp32"]["drift"]["all"]["add_mm_max"] < 1e-3 and b["onnx_fp32"]["accuracy_change"] == 0
     assert b["onnx_int8:m.int8.onnx"]["accuracy_change"] == -100.0
+    assert b["onnx_int8:m.int8.onnx"]["flips"]["lost"] == len(exact) and b["onnx_fp32"]["flips"]["lost"] == 0
     assert b["onnx_int8:m.int8.onnx"]["drift"]["all"]["add_mm_mean"] > 20
     assert not report["passed"]
     assert report["gates"] == {"onnx_fp32: accuracy drop <= 1.0 pts": True,
@@ -62,3 +63,20 @@ def test_gates_pass_a_faithful_backend_and_fail_a_drifting_one():
                         lambda: [batch], "site", OBJECTS, POINTS, Gates(max_drift_mm=0.01),
                         rotation="allocentric")
     assert not report["passed"]
+
+
+def test_flips_count_both_ways_and_bound_the_change():
+    from types import SimpleNamespace
+
+    from export.parity import flips
+
+    objects = [SimpleNamespace(obj_id=1, diameter=0.1), SimpleNamespace(obj_id=2, diameter=0.2)]
+    ref = {"errors": {1: [0.005, 0.005, 0.02, 0.02], 2: [0.01] * 4}}
+    other = {"errors": {1: [0.02, 0.005, 0.005, 0.02], 2: [0.03, 0.03, 0.01, 0.01]}}
+    f = flips(ref, other, objects)
+    assert (f["lost"], f["gained"]) == (3, 1)
+    # per object: net 0 and -1/2; variances (2/4 - 0) / 4 and (2/4 - 1/4) / 4; mean over 2 objects
+    half = 100 * 1.96 * np.sqrt(0.125 + 0.0625) / 2
+    np.testing.assert_allclose(f["change_ci95"], [-25 - half, -25 + half])
+    same = flips(ref, ref, objects)
+    assert (same["lost"], same["gained"], same["change_ci95"]) == (0, 0, [0.0, 0.0])
