@@ -3,13 +3,15 @@
 # docs/RESULTS.md: render the validation and test scenes, train the edge preset (EfficientNet-Lite0
 # from its ImageNet weights, crops rendered online, the point-matching loss, allocentric
 # rotations), evaluate on the held-out test split, export fp32 + int8, run the parity suite.
-# Training, two stages on 2 CPU cores, ~150 min in all; a stage stopped by --time-budget or a kill
-# continues exactly with the same command plus --resume (RESUME=1 resumes both):
-#   1. 18 epochs x 600 steps x 32 crops (345,600 crops, ~72 min), the point-matching loss on the
-#      raw 3x3 output (the first pm recipe);
-#   2. from stage 1's best weights (--init, fresh optimizer), 17 more epochs on new scenes
-#      (--seed 1) with the points matched under the nearest rotation of the output (the default
-#      --pm-rotation projected), which stops the network hedging between look-alike poses.
+# Training, two stages on 2 CPU cores, 150 min in all (each stage stops at its --time-budget; a
+# stage stopped by a kill continues exactly with the same command plus --resume, RESUME=1
+# resumes both):
+#   1. 125 min from ImageNet weights (480,000 crops on the machine of docs/RESULTS.md; the budget
+#      stopped it in epoch 26 of 30): the point-matching loss under the nearest rotation of the
+#      output, plus the training-only coordinate head (--coord-weight 1.0: each cell of the
+#      backbone's grid regresses the model point it sees; dropped from best.pt, never exported);
+#   2. 25 min from stage 1's best weights (--init, fresh optimizer, no head), on new scenes
+#      (--seed 1), at a low lr decaying fast: validation rose from 38.9% to 41.8% in 4 epochs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -17,12 +19,12 @@ P=.venv/bin/poselectr
 # benchmark's 800-image test split (its own seed stream, never used for any choice).
 [ -f data/synth/synth_info.json ] || $P synth --preset benchmark --train-images 400 --test-images 800 \
   --out data/synth --workers 2
-$P train --data data/synth --preset edge --online 19200 --epochs 18 --steps-per-epoch 600 \
-  --lr 5e-4 --lr-decay 0.83 --patience 0 --workers 1 --threads 2 --val-limit 600 \
-  --pm-rotation raw --out runs/edge ${RESUME:+--resume}
-$P train --data data/synth --preset edge --online 19200 --epochs 17 --steps-per-epoch 600 \
-  --lr 3e-4 --lr-decay 0.85 --patience 0 --workers 1 --threads 2 --val-limit 600 \
-  --init runs/edge/best.pt --seed 1 --time-budget 78 --out runs/edge2 ${RESUME:+--resume}
+$P train --data data/synth --preset edge --online 19200 --epochs 30 --steps-per-epoch 600 \
+  --lr 5e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --coord-weight 1.0 --time-budget 125 --out runs/edge ${RESUME:+--resume}
+$P train --data data/synth --preset edge --online 19200 --epochs 7 --steps-per-epoch 600 \
+  --lr 8e-5 --lr-decay 0.8 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --init runs/edge/best.pt --seed 1 --time-budget 25 --out runs/edge2 ${RESUME:+--resume}
 $P eval --checkpoint runs/edge2/best.pt --data data/synth --split test --out runs/edge2/eval
 mkdir -p poselectr/assets
 cp runs/edge2/best.pt poselectr/assets/edge.pt

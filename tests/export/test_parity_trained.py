@@ -17,12 +17,17 @@ ASSETS = Path(__file__).resolve().parents[2] / "poselectr" / "assets"
 
 @pytest.fixture(scope="module")
 def heldout(tmp_path_factory):
-    """Held-out scenes of all built-in objects (a seed the training data never used)."""
+    """Held-out scenes of all built-in objects (a seed the training data never used).
+
+    900 crops: with ~3.5 mm of int8 drift a few percent of crops cross the threshold each way,
+    so the net change has a paired 95% interval of about +-3 points at 180 crops (the size
+    until Dec 16, where a file at -0.5 points on 1,199 validation crops read -1.6) and about
+    +-1.4 at 900; a 1-point gate needs the larger sample to mean anything."""
     from poselectr.synth.generate import SplitSpec, SynthConfig, generate
     from poselectr.synth.objects import builtin_objects
 
     root = tmp_path_factory.mktemp("heldout")
-    cfg = SynthConfig(splits=(SplitSpec("train", 12, 3), SplitSpec("test", 60, 3)), images_per_scene=60,
+    cfg = SynthConfig(splits=(SplitSpec("train", 12, 3), SplitSpec("test", 300, 3)), images_per_scene=60,
                       seed=2027)
     generate(root, builtin_objects(), cfg, workers=1, progress=False)
     return root
@@ -50,10 +55,10 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     assert fp32["add_mm_max"] < 0.01, fp32
     assert int8["accuracy_change"] >= -1.0, int8["accuracy_change"]
     assert rc == 0 and report["passed"]
-    # The shipped model is the stage-2 one (38.8% on the benchmark test split, 40.2% on these
-    # scenes; stage 1 alone, 29.6% here, the first model, 13.9%, or an untrained one would fail).
+    # The shipped model is a trained one (40.8% on the benchmark test split, 41.8% on these
+    # scenes; the first model, 13.9%, or an untrained one would fail).
     assert b["pytorch"]["mean_accuracy"] >= 35.0, b["pytorch"]["mean_accuracy"]
-    # and its int8 file drifts 3.4 mm here (stage 1's 4.8 mm would fail; the goal is 1 mm)
+    # and its int8 file drifts ~3.5 mm (the Dec 15 stage-1 file's 4.8 mm would fail; the goal is 1 mm)
     assert int8["drift"]["all"]["add_mm_mean"] < 4.0, int8["drift"]["all"]
 
 
