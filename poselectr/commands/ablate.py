@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from poselectr.cli import main
     from poselectr.commands.evaluate import evaluate_checkpoint
+    from runtime.output_paths import write_text_atomic
 
     extra = [a for a in args.train_args if a != "--"]
     rows = {}
@@ -46,11 +47,11 @@ def run(args: argparse.Namespace) -> int:
                 return rc
             summary = evaluate_checkpoint(out / "last.pt", args.data, args.split,
                                           args.eval_limit)[0]
-            done.write_text(json.dumps(summary["mean"] | {"per_object": summary["per_object"]}))
+            write_text_atomic(done, json.dumps(summary["mean"] | {"per_object": summary["per_object"]}))
         rows[variant] = json.loads(done.read_text())
     table = ablation_table(rows)
     print(table)
-    (args.out / "ablation.md").write_text(table)
+    write_text_atomic(args.out / "ablation.md", table)
     return 0
 
 
