@@ -158,6 +158,9 @@ class TrainConfig:
     `coord_weight`: weight of the training-only coordinate head's loss (`models.coord_head`,
     `losses.CoordinateLoss`: each cell of twice the backbone grid regresses the model point it sees),
     added to the pose loss; 0 (default): no head. Needs rendered depth, so online training.
+    `ema`: decay per step of an exponential moving average of the weights (`poselectr.ema`) that
+    validation, `best.pt` and so export use; training goes on from the raw weights. 0 (default):
+    no average, the raw weights are validated and kept.
     """
 
     epochs: int = 8
@@ -176,6 +179,7 @@ class TrainConfig:
     crop_scale_jitter: tuple[float, float] = (1.0, 1.5)
     crop_shift_jitter: float = 0.15
     coord_weight: float = 0.0
+    ema: float = 0.0
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -186,6 +190,9 @@ class TrainConfig:
             raise ConfigError(f"crop shift jitter is a fraction of the box in [0, 1), got {self.crop_shift_jitter}")
         if not self.coord_weight >= 0:
             raise ConfigError(f"coord weight must be >= 0 (0: no coordinate head), got {self.coord_weight}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ConfigError(f"EMA decay is a fraction in [0, 1) per step (0: off; 0.999 averages about "
+                              f"the last 1000 steps), got {self.ema}")
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from poselectr.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from poselectr.config import DEFAULT_FREEZE, Config
+from poselectr.ema import WeightAverage
 from poselectr.evaluate import EvaluationSet, torch_predictor
 from poselectr.losses import CoordinateLoss, point_matching_loss, pose_loss, stack_symmetries
 from poselectr.models import build_model
@@ -153,6 +154,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         if ck["config_obj"].model != cfg.model:
             raise PoselectrError(f"{last_path} was trained with another model config; "
                                  "resume with the same preset/variant or a new --out")
+        if (ck["config_obj"].train.ema > 0) != (tc.ema > 0):
+            raise PoselectrError(f"{last_path} was trained with --ema {ck['config_obj'].train.ema:g}; "
+                                 "resume with it or a new --out")
         if (ck["config_obj"].train.coord_weight > 0) != (tc.coord_weight > 0):
             raise PoselectrError(f"{last_path} was trained with --coord-weight "
                                  f"{ck['config_obj'].train.coord_weight:g}; resume with it or a new --out")
@@ -168,6 +172,10 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             # a kill after last.pt but before metrics.jsonl of an epoch end left the log short
             write_metrics(out / "metrics.jsonl", history)
 
+    # after init/resume/freeze, so the average starts from the weights training starts from
+    ema = WeightAverage(model, tc.ema) if tc.ema > 0 else None
+    if ema is not None and resume:
+        ema.load_state_dict(ck["ema"])
     ddp_model = model
     if world > 1:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model)
@@ -199,6 +207,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             "scheduler": sched.state_dict(), "epoch": epoch, "step_in_epoch": step,
             "history": history, "best_metric": best, "stale_epochs": stale,
             "torch_rng": torch.get_rng_state(), "objects": [o.__dict__ for o in objects],
+            **({"ema": ema.state_dict()} if ema is not None else {}),
         }
 
     epoch = start_epoch
@@ -248,6 +257,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             seen += len(images)
             sums["loss"] += loss.item() * len(images)
@@ -270,7 +281,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             bar.close()
         sched.step()
         train_time = time.perf_counter() - t_epoch
-        val = validate(model, val_set, objects, points, cfg) if rank == 0 else {}
+        val = validate(ema.module if ema is not None else model, val_set, objects, points, cfg) \
+            if rank == 0 else {}
         entry = {
             "epoch": epoch + 1, "lr": opt.param_groups[0]["lr"] / tc.lr_decay,
             **{k: v / max(seen, 1) for k, v in sums.items()},
@@ -390,18 +402,23 @@ def write_metrics(path: Path, history: list[dict]) -> None:
 
 def deployable(snapshot: dict) -> dict:
     """A checkpoint without optimizer/RNG state: what eval, export and users need (1/3 the size);
-    `last.pt` keeps everything for --resume."""
+    `last.pt` keeps everything for --resume. With --ema its weights are the average (the ones
+    validated), not the raw ones."""
     keep = ("config", "model", "epoch", "history", "best_metric", "objects")
     out = {k: snapshot[k] for k in keep}
+    if "ema" in snapshot:
+        out["model"] = snapshot["ema"]["model"]
     out["model"] = without_coordinate_head(out["model"])  # training-only
     return out
 
 
 def validate(model, dataset, objects, points, cfg: Config, batch_size: int = 64) -> dict:
-    """Mean validation metrics (fp32, eval mode) over `dataset`."""
+    """Mean validation metrics (fp32, eval mode) over `dataset`; `model` is left in the mode
+    it came in."""
+    was_training = model.training
     val = EvaluationSet(dataset, tuple(objects), points, {}, cfg.model.translation, cfg.model.rotation)
     summary, _ = val.evaluate(torch_predictor(model), batch_size)
-    model.train()
+    model.train(was_training)
     return summary["mean"]
 
 

@@ -80,6 +80,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="train a coordinate head beside the pose (each cell of twice the backbone grid "
                         "regresses the model point it sees; training only, never exported) with "
                         "this weight on its loss (default 0: off); needs --online")
+    p.add_argument("--ema", type=float, default=None, metavar="DECAY",
+                   help="validate and keep (best.pt, export) an exponential moving average of the "
+                        "weights with this decay per step, e.g. 0.999 (about the last 1000 steps); "
+                        "default 0: the raw weights")
     p.add_argument("--checkpoint-every", type=int, default=200,
                    help="also checkpoint every N steps inside an epoch (0: end of epoch only)")
     p.add_argument("--time-budget", type=float, default=0.0,
@@ -115,7 +119,7 @@ def build_config(args: argparse.Namespace, num_objects: int):
               "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,
               "num_workers": args.workers, "init": str(args.init) if args.init else None,
               "crop_scale_jitter": tuple(args.crop_scale_jitter) if args.crop_scale_jitter else None,
-              "crop_shift_jitter": args.crop_shift_jitter, "coord_weight": args.coord_weight}
+              "crop_shift_jitter": args.crop_shift_jitter, "coord_weight": args.coord_weight, "ema": args.ema}
     bf16 = args.bf16 if args.bf16 is not None else cfg.model.backbone.startswith("resnet")
     t = replace(t, loss=loss, bf16=bf16,
                 **{k: v for k, v in fields.items() if v is not None})

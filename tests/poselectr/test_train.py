@@ -255,3 +255,35 @@ def test_crop_jitter_flags_reach_the_training_crops(small_bop, tmp_path, monkeyp
     # no jitter left: a training crop is exactly the evaluation crop of the same instance
     np.testing.assert_allclose(train_set.crop_box(0, np.random.default_rng(0)), train_set.crop_box(0))
     assert load_checkpoint(out / "last.pt")["config_obj"].train.crop_scale_jitter == (1.2, 1.2)
+
+
+def test_ema_run_validates_and_keeps_the_average_and_resumes_exactly(small_bop, tmp_path, capsys,
+                                                                      monkeypatch):
+    import poselectr.train as train_module
+
+    validated, validate = [], train_module.validate
+
+    def spy(model, *a, **kw):
+        validated.append({k: v.clone() for k, v in model.state_dict().items()})
+        return validate(model, *a, **kw)
+
+    monkeypatch.setattr(train_module, "validate", spy)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    ema = ["--ema", "0.5", "--epochs", "1"]
+    assert main([*TRAIN, *ema, "--data", str(small_bop), "--out", str(full)]) == 0
+    last, best = load_checkpoint(full / "last.pt"), load_checkpoint(full / "best.pt")
+    assert last["ema"]["updates"] == 3
+    # best.pt carries the averaged weights (those validated), not the raw ones training goes on from
+    assert all(torch.equal(best["model"][k], last["ema"]["model"][k]) for k in best["model"])
+    assert any(not torch.equal(last["model"][k], last["ema"]["model"][k]) for k in best["model"])
+    # ... and the epoch's validation figure is theirs
+    assert all(torch.equal(validated[0][k], last["ema"]["model"][k]) for k in best["model"])
+    # a kill mid-epoch resumes the average too
+    assert main([*TRAIN, *ema, "--data", str(small_bop), "--out", str(cut), "--time-budget", "1e-9"]) == 0
+    assert main([*TRAIN, *ema, "--data", str(small_bop), "--out", str(cut), "--resume"]) == 0
+    a, b = last["ema"]["model"], load_checkpoint(cut / "last.pt")["ema"]["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _losses(_history(cut)) == _losses(last["history"])
+    capsys.readouterr()
+    assert main([*TRAIN, "--epochs", "2", "--data", str(small_bop), "--out", str(cut), "--resume"]) == 2
+    assert "was trained with --ema 0.5; resume with it" in capsys.readouterr().err
