@@ -202,6 +202,12 @@ def run(args: argparse.Namespace) -> int:
     if schedule is not None:
         for obj_id in sorted(schedule.obj_ids):
             meta.object_index(obj_id)  # fail before opening the camera, not at frame 1000
+    if not args.intrinsics:
+        # cameras, videos, folders and streams carry no camera matrix, and a pose needs one:
+        # say so before the camera opens, not at its first frame
+        raise PoselectrError("no camera intrinsics: pass --intrinsics FILE (OpenCV YAML, ROS "
+                             "camera_info YAML or BOP camera.json; `poselectr calibrate` writes one "
+                             "from checkerboard photos)")
     tracker = None
     if schedule is not None and args.track is not False:
         from runtime.tracking import PoseTracker, TrackerConfig

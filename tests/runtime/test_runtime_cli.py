@@ -189,8 +189,9 @@ def test_refusals(setup):
         run_cli(base + ["--box", "1,700,10,20,20"])
     with pytest.raises(PoselectrError, match="--box takes OBJ_ID,x,y,w,h"):
         run_cli(base + ["--box", "1,2,3"])
-    with pytest.raises(PoselectrError, match="no camera intrinsics"):
-        run_cli(["--model", setup["model"], "--source", setup["frames"], "--box", "1,0,0,5,5"])
+    # before the source opens too: the missing source is not the first problem named
+    with pytest.raises(PoselectrError, match="no camera intrinsics: pass --intrinsics FILE"):
+        run_cli(["--model", setup["model"], "--source", "/nonexistent", "--box", "1,0,0,5,5"])
 
 
 def test_missing_viz_names_the_extra(setup, monkeypatch):
