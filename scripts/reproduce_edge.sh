@@ -11,7 +11,11 @@
 #      output, plus the training-only coordinate head (--coord-weight 1.0: each cell of the
 #      backbone's grid regresses the model point it sees; dropped from best.pt, never exported);
 #   2. 25 min from stage 1's best weights (--init, fresh optimizer, no head), on new scenes
-#      (--seed 1), at a low lr decaying fast: validation rose from 38.9% to 41.8% in 4 epochs.
+#      (--seed 1), at a low lr decaying fast, validating and keeping the exponential moving
+#      average of the weights (--ema 0.999, about the last 1,000 steps): validation 37.2% after
+#      its first epoch (the average still holds the restart's first steps), 43.4% after its
+#      sixth; without the average the same stage read 41.8% at best, and its epochs jumped by
+#      up to 3 points.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -24,7 +28,7 @@ $P train --data data/synth --preset edge --online 19200 --epochs 30 --steps-per-
   --coord-weight 1.0 --time-budget 125 --out runs/edge ${RESUME:+--resume}
 $P train --data data/synth --preset edge --online 19200 --epochs 7 --steps-per-epoch 600 \
   --lr 8e-5 --lr-decay 0.8 --patience 0 --workers 1 --threads 2 --val-limit 600 \
-  --init runs/edge/best.pt --seed 1 --time-budget 25 --out runs/edge2 ${RESUME:+--resume}
+  --init runs/edge/best.pt --seed 1 --ema 0.999 --time-budget 25 --out runs/edge2 ${RESUME:+--resume}
 $P eval --checkpoint runs/edge2/best.pt --data data/synth --split test --out runs/edge2/eval
 mkdir -p poselectr/assets
 cp runs/edge2/best.pt poselectr/assets/edge.pt
