@@ -66,8 +66,11 @@ def model_from_checkpoint(path: str | Path, expect_preset: str | None = None):
     ckpt = load_checkpoint(path, expect_preset)
     cfg: Config = ckpt["config_obj"]
     model = build_model(cfg.model)
+    # a last.pt of an --ema run holds the raw weights training goes on from and the average that
+    # was validated (and that best.pt holds): users get the average
+    state = ckpt["ema"]["model"] if "ema" in ckpt else ckpt["model"]
     # a last.pt of a run with the training-only coordinate head carries its weights too
-    missing, unexpected = model.load_state_dict(without_coordinate_head(ckpt["model"]), strict=False)
+    missing, unexpected = model.load_state_dict(without_coordinate_head(state), strict=False)
     if missing or unexpected:
         raise PoselectrError(
             f"{path}: weights do not fit the {cfg.preset}/{cfg.variant} model "

@@ -159,8 +159,9 @@ class TrainConfig:
     `losses.CoordinateLoss`: each cell of twice the backbone grid regresses the model point it sees),
     added to the pose loss; 0 (default): no head. Needs rendered depth, so online training.
     `ema`: decay per step of an exponential moving average of the weights (`poselectr.ema`) that
-    validation, `best.pt` and so export use; training goes on from the raw weights. 0 (default):
-    no average, the raw weights are validated and kept.
+    validation, `best.pt` and so export use; training goes on from the raw weights. Ramped up
+    over the first updates (`WeightAverage`). 0 (default): no average, the raw weights are
+    validated and kept.
     """
 
     epochs: int = 8
@@ -191,8 +192,8 @@ class TrainConfig:
         if not self.coord_weight >= 0:
             raise ConfigError(f"coord weight must be >= 0 (0: no coordinate head), got {self.coord_weight}")
         if not 0.0 <= self.ema < 1.0:
-            raise ConfigError(f"EMA decay is a fraction in [0, 1) per step (0: off; 0.999 averages about "
-                              f"the last 1000 steps), got {self.ema}")
+            raise ConfigError(f"EMA decay is a fraction in [0, 1) per step (0: off; e.g. 0.999), "
+                              f"got {self.ema}")
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,13 @@ import torch
 class WeightAverage:
     """An EMA copy of a module: ``avg = d * avg + (1 - d) * weights`` after every step.
 
-    The decay ramps up as ``min(decay, (1 + n) / (10 + n))`` over the first updates (n counts
-    them), so an average started from a fresh initialisation forgets it within a few dozen steps
-    instead of a few thousand. BatchNorm running statistics are averaged as weights are; integer
-    buffers (BatchNorm's step counters) are copied.
+    The decay ramps up as ``min(decay, (1 + n) / (10 + n))`` (n counts the updates; TensorFlow's
+    ExponentialMovingAverage with num_updates), so an average started from a fresh
+    initialisation forgets it within a few dozen steps instead of a few thousand. The ramp is
+    slow: 0.999 is reached only after ~9,000 updates, so a run of a few thousand steps averages
+    over the last ~n / 9 of them (0.9975 and ~400 steps at n = 3,600). BatchNorm running
+    statistics are averaged as weights are; integer buffers (BatchNorm's step counters) are
+    copied.
 
     Args:
         model: the module being trained (deep-copied; the copy is kept in eval mode, without

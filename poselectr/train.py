@@ -154,7 +154,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         if ck["config_obj"].model != cfg.model:
             raise PoselectrError(f"{last_path} was trained with another model config; "
                                  "resume with the same preset/variant or a new --out")
-        if (ck["config_obj"].train.ema > 0) != (tc.ema > 0):
+        if ck["config_obj"].train.ema != tc.ema:
             raise PoselectrError(f"{last_path} was trained with --ema {ck['config_obj'].train.ema:g}; "
                                  "resume with it or a new --out")
         if (ck["config_obj"].train.coord_weight > 0) != (tc.coord_weight > 0):

@@ -12,10 +12,10 @@
 #      backbone's grid regresses the model point it sees; dropped from best.pt, never exported);
 #   2. 25 min from stage 1's best weights (--init, fresh optimizer, no head), on new scenes
 #      (--seed 1), at a low lr decaying fast, validating and keeping the exponential moving
-#      average of the weights (--ema 0.999, about the last 1,000 steps): validation 37.2% after
-#      its first epoch (the average still holds the restart's first steps), 43.4% after its
-#      sixth; without the average the same stage read 41.8% at best, and its epochs jumped by
-#      up to 3 points.
+#      average of the weights (--ema 0.999, ramped up from the restart: over its 3,600 steps the
+#      decay reached 0.9975, an average of about the last 400): validation 37.2% after its first
+#      epoch, 43.4% after its sixth; without the average the same stage read 41.8% at best, and
+#      its epochs jumped by up to 3 points.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr

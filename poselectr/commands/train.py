@@ -82,8 +82,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "this weight on its loss (default 0: off); needs --online")
     p.add_argument("--ema", type=float, default=None, metavar="DECAY",
                    help="validate and keep (best.pt, export) an exponential moving average of the "
-                        "weights with this decay per step, e.g. 0.999 (about the last 1000 steps); "
-                        "default 0: the raw weights")
+                        "weights with this decay per step, e.g. 0.999, ramped up as "
+                        "min(DECAY, (1+n)/(10+n)) over the n steps so far; default 0: the raw weights")
     p.add_argument("--checkpoint-every", type=int, default=200,
                    help="also checkpoint every N steps inside an epoch (0: end of epoch only)")
     p.add_argument("--time-budget", type=float, default=0.0,

@@ -278,6 +278,9 @@ def test_ema_run_validates_and_keeps_the_average_and_resumes_exactly(small_bop, 
     assert any(not torch.equal(last["model"][k], last["ema"]["model"][k]) for k in best["model"])
     # ... and the epoch's validation figure is theirs
     assert all(torch.equal(validated[0][k], last["ema"]["model"][k]) for k in best["model"])
+    # eval / export / ablate of last.pt load the average too, not the raw weights
+    from_last = model_from_checkpoint(full / "last.pt")[0].state_dict()
+    assert all(torch.equal(from_last[k], last["ema"]["model"][k]) for k in best["model"])
     # a kill mid-epoch resumes the average too
     assert main([*TRAIN, *ema, "--data", str(small_bop), "--out", str(cut), "--time-budget", "1e-9"]) == 0
     assert main([*TRAIN, *ema, "--data", str(small_bop), "--out", str(cut), "--resume"]) == 0
@@ -286,4 +289,7 @@ def test_ema_run_validates_and_keeps_the_average_and_resumes_exactly(small_bop, 
     assert _losses(_history(cut)) == _losses(last["history"])
     capsys.readouterr()
     assert main([*TRAIN, "--epochs", "2", "--data", str(small_bop), "--out", str(cut), "--resume"]) == 2
+    assert "was trained with --ema 0.5; resume with it" in capsys.readouterr().err
+    assert main([*TRAIN, "--ema", "0.9", "--epochs", "2", "--data", str(small_bop), "--out", str(cut),
+                 "--resume"]) == 2  # another decay would not resume the same run either
     assert "was trained with --ema 0.5; resume with it" in capsys.readouterr().err
