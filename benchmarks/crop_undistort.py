@@ -69,7 +69,14 @@ def main(argv: list[str] | None = None) -> int:
         mx, my = crop_maps(K, dist, square, a.size)  # the box moves every frame: maps per box
         return cv2.remap(frame, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
-    paths = {"full-frame remap + warpAffine (runtime today)": full, "crop-only remap": direct}
+    def crop_camera():
+        # OpenCV's own map builder, asked for an S x S image seen by the crop's camera
+        K_crop = np.vstack([crop_matrix(square, a.size), [0.0, 0.0, 1.0]]) @ K
+        m1, m2 = cv2.initUndistortRectifyMap(K, dist, None, K_crop, (a.size, a.size), cv2.CV_16SC2)
+        return cv2.remap(frame, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    paths = {"full-frame remap + warpAffine (runtime today)": full, "crop-only remap": direct,
+             "crop-only, crop camera maps": crop_camera}
     times = {k: [] for k in paths}
     for _ in range(20):
         for f in paths.values():
@@ -80,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             f()
             times[k].append((time.perf_counter() - t0) * 1e3)
     diff = np.abs(full().astype(np.int16) - direct().astype(np.int16))
+    diff_cam = np.abs(full().astype(np.int16) - crop_camera().astype(np.int16))
     base = np.median(times[next(iter(paths))])
     print(f"### {W}x{H} frame, one {a.size}x{a.size} crop, OpenCV threads {a.threads}, {a.runs} interleaved runs\n")
     print("| path | p50 ms | p90 ms | x today |")
@@ -88,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {k} | {np.median(v):.3f} | {np.percentile(v, 90):.3f} | {np.median(v) / base:.2f} |")
     print(f"\ncrops differ by {diff.mean():.2f} mean, {diff.max()} max (8-bit levels; the "
           "runtime's path resamples twice, the crop-only path once)")
+    print(f"crop camera maps: {diff_cam.mean():.2f} mean, {diff_cam.max()} max")
     return 0
 
 

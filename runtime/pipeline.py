@@ -93,7 +93,11 @@ class PosePipeline:
     Attributes:
         stats: running timings.
         last_timings: the timings of the latest frame.
-        last_image: the latest prepared (undistorted, BGR uint8) frame the poses refer to.
+        last_image: the latest frame, undistorted, BGR uint8 (H, W, 3): what the poses and
+            boxes refer to. Only the crops are undistorted to estimate poses; the whole frame is
+            undistorted on the first read of this attribute, so a loop that never shows frames
+            never pays for it.
+        last_size: (width, height) [px] of the latest frame.
         last_K: (3, 3) camera matrix [px] the latest poses were decoded with.
     """
 
@@ -109,8 +113,10 @@ class PosePipeline:
         self.preprocessor = Preprocessor(self.metadata, intrinsics, undistort)
         self.stats = PipelineStats()
         self.last_timings = StageTimings()
-        self.last_image: np.ndarray | None = None
         self.last_K: np.ndarray | None = None
+        self.last_size: tuple[int, int] | None = None
+        self._frame: np.ndarray | None = None  # the latest prepared (distorted) frame
+        self._undistorted: np.ndarray | None = None
         self._K: dict[tuple[int, int], np.ndarray] = {}  # scaled camera matrix per frame size
 
     def detections(
@@ -193,5 +199,13 @@ class PosePipeline:
             postprocess=(t3 - t2) * 1e3,
         )
         self.stats.add(self.last_timings, len(dets))
-        self.last_image, self.last_K = prepared, K
+        self._frame, self._undistorted = prepared, None
+        self.last_K, self.last_size = K, (w, h)
         return poses
+
+    @property
+    def last_image(self) -> np.ndarray | None:
+        """The latest frame, undistorted on its first read (see the class docstring)."""
+        if self._undistorted is None and self._frame is not None:
+            self._undistorted = self.preprocessor.undistort_frame(self._frame)
+        return self._undistorted

@@ -11,7 +11,9 @@ Accepted frames (anything else is refused with `FrameError`):
 Boxes are (x, y, w, h) [px] in the (undistorted) frame; each becomes the square crop
 ``geometry.square_box(x, y, w, h, crop_scale)`` that training used. Undistortion keeps K as the
 new camera matrix, so the same K decodes poses and box coordinates barely move for mild lenses.
-Crop pixels outside the frame are black.
+Only the crops are undistorted (`Undistorter.crop`); the whole frame only when something shows
+it. Crop pixels the camera did not see are black (past the undistorted frame's edge a crop
+still shows what a barrel-distorted sensor saw there).
 """
 
 from __future__ import annotations
@@ -104,40 +106,69 @@ _REMAP_LIMIT = 32767  # cv2.remap: frame sides must stay below SHRT_MAX
 
 
 class Undistorter:
-    """Undistorts frames of one camera, with the remap tables computed once per frame size."""
+    """Undistorts frames or single crops of one camera, its intrinsics scaled once per frame size.
+
+    The runtime undistorts only the crops it feeds the network (`crop`): one remap of S x S
+    pixels, sampled straight from the distorted frame, instead of a remap of the whole frame and
+    a second resampling into the crop (7.7x less time for one 128 px crop of a 640x480 frame:
+    `python -m benchmarks.crop_undistort`). Whole frames (`__call__`) are undistorted only for
+    what shows them (Rerun, drawn overlays, the tracker's appearance check).
+    """
 
     def __init__(self, intrinsics: CameraIntrinsics) -> None:
         self.intrinsics = intrinsics
-        # per frame size: the scaled intrinsics and their remap tables (None: no distortion)
-        self._maps: dict[tuple[int, int], tuple[CameraIntrinsics, tuple | None]] = {}
+        self._cams: dict[tuple[int, int], CameraIntrinsics] = {}
+        # per frame size: the whole-frame remap tables, built on the first whole frame
+        self._maps: dict[tuple[int, int], tuple] = {}
 
     def intrinsics_for(self, width: int, height: int) -> CameraIntrinsics:
         """The intrinsics scaled to a frame size (IntrinsicsError for another aspect ratio)."""
-        if (width, height) in self._maps:
-            return self._maps[(width, height)][0]
-        return self.intrinsics.scaled_to(width, height)
+        cam = self._cams.get((width, height))
+        if cam is None:
+            cam = self._cams[(width, height)] = self.intrinsics.scaled_to(width, height)
+        return cam
+
+    def _distorting(self, width: int, height: int) -> CameraIntrinsics | None:
+        """The frame size's camera when it has distortion to remove, else None."""
+        cam = self.intrinsics_for(width, height)
+        if not cam.has_distortion:
+            return None
+        if max(width, height) >= _REMAP_LIMIT:
+            raise FrameError(
+                f"frame is {width}x{height}: OpenCV cannot undistort frames with a side of "
+                f"{_REMAP_LIMIT} px or more; downscale the frames, or pass --no-undistort "
+                "(undistort=False) if they are already rectified"
+            )
+        return cam
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        """Undistort a (H, W, 3) frame; K stays the camera matrix of the result."""
+        """Undistort a whole (H, W, 3) frame; K stays the camera matrix of the result."""
         h, w = image.shape[:2]
-        entry = self._maps.get((w, h))
-        if entry is None:
-            cam = self.intrinsics.scaled_to(w, h)
-            maps = None
-            if cam.has_distortion:
-                if max(w, h) >= _REMAP_LIMIT:
-                    raise FrameError(
-                        f"frame is {w}x{h}: OpenCV cannot undistort frames with a side of "
-                        f"{_REMAP_LIMIT} px or more; downscale the frames, or pass --no-undistort "
-                        "(undistort=False) if they are already rectified"
-                    )
-                # fixed-point maps remap about twice as fast as float ones, to 1/32 px
-                maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)
-            entry = self._maps[(w, h)] = (cam, maps)
-        maps = entry[1]
-        if maps is None:
+        cam = self._distorting(w, h)
+        if cam is None:
             return image
+        maps = self._maps.get((w, h))
+        if maps is None:
+            # fixed-point maps remap about twice as fast as float ones, to 1/32 px
+            maps = self._maps[(w, h)] = cv2.initUndistortRectifyMap(
+                cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)
         return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def crop(self, image: np.ndarray, square: np.ndarray, size: int) -> np.ndarray:
+        """The `size` x `size` crop of the square box (cx, cy, side) [px] of the *undistorted*
+        frame, sampled from the distorted (H, W, 3) `image` in one remap.
+
+        Equals ``crop(self(image), square, size)`` up to interpolation (one resampling instead of
+        two): OpenCV builds the maps of an S x S image seen by the crop's camera, the crop
+        affine times K, so its full distortion model applies unchanged.
+        """
+        h, w = image.shape[:2]
+        cam = self._distorting(w, h)
+        if cam is None:
+            return crop(image, square, size)
+        K_crop = np.vstack([crop_matrix(square, size), [0.0, 0.0, 1.0]]) @ cam.K
+        m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, K_crop, (size, size), cv2.CV_16SC2)
+        return cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def check_box(box: Sequence[float], width: int, height: int) -> Box:
@@ -199,7 +230,8 @@ class Preprocessor:
 
     Args:
         metadata: the model's metadata (input size, crop scale, colour order, mean/std).
-        intrinsics: the camera; with `undistort`, frames are undistorted before cropping.
+        intrinsics: the camera; with `undistort`, each crop is sampled from the undistorted
+            frame (boxes are in undistorted pixels), without undistorting the whole frame.
         undistort: whether to undistort (frames already rectified need not be).
     """
 
@@ -215,11 +247,13 @@ class Preprocessor:
         self.undistorter = Undistorter(intrinsics) if intrinsics is not None and undistort else None
 
     def prepare_frame(self, image: np.ndarray) -> np.ndarray:
-        """Check, convert and undistort a frame -> (H, W, 3) uint8 BGR."""
-        image = to_bgr_uint8(image)
-        if self.undistorter is not None:
-            image = self.undistorter(image)
-        return image
+        """Check and convert a frame -> (H, W, 3) uint8 BGR, still distorted: `crop_boxes`
+        undistorts only the crops, and `undistort_frame` the whole frame for display."""
+        return to_bgr_uint8(image)
+
+    def undistort_frame(self, image: np.ndarray) -> np.ndarray:
+        """A prepared (H, W, 3) frame undistorted whole (itself without undistortion)."""
+        return self.undistorter(image) if self.undistorter is not None else image
 
     def crop_boxes(
         self, image: np.ndarray, boxes: Sequence[Box] | None
@@ -227,9 +261,10 @@ class Preprocessor:
         """Crop and normalize boxes of a prepared frame.
 
         Args:
-            image: (H, W, 3) uint8 BGR frame from `prepare_frame`.
-            boxes: (x, y, w, h) [px] boxes; None for one crop of the whole frame (the square
-                around it, no crop_scale margin).
+            image: (H, W, 3) uint8 BGR frame from `prepare_frame` (distorted; each crop is
+                undistorted here).
+            boxes: (x, y, w, h) [px] boxes in the undistorted frame; None for one crop of the
+                whole frame (the square around it, no crop_scale margin).
 
         Returns:
             batch: (B, 3, S, S) float32 network input.
@@ -243,14 +278,15 @@ class Preprocessor:
             squares = [square_box(*check_box(b, w, h), scale) for b in boxes]
         S = self.size
         crops = np.empty((len(squares), S, S, 3), dtype=np.uint8)
+        take = self.undistorter.crop if self.undistorter is not None else crop
         for i, sq in enumerate(squares):
-            crops[i] = crop(image, sq, S)
+            crops[i] = take(image, sq, S)
         return self.normalize(crops), np.array(squares, dtype=np.float64).reshape(-1, 3)
 
     def __call__(
         self, image: np.ndarray, boxes: Sequence[Box] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`prepare_frame` then `crop_boxes`: returns (batch, squares, prepared frame)."""
+        """`prepare_frame` then `crop_boxes`: returns (batch, squares, prepared (distorted) frame)."""
         frame = self.prepare_frame(image)
         batch, squares = self.crop_boxes(frame, boxes)
         return batch, squares, frame

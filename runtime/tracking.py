@@ -178,6 +178,12 @@ class PoseTracker:
         self.config = config or TrackerConfig()
         self.tracks: dict[int, Track] = {}
 
+    @property
+    def needs_image(self) -> bool:
+        """Whether `update` reads the frame (the appearance check is on): pass None otherwise
+        and the pipeline never undistorts a whole frame."""
+        return self.config.max_appearance > 0
+
     def boxes(self, detections: Iterable[Detection | tuple] = (), override: bool = False) -> list[Detection]:
         """This frame's boxes: a detection's for each object without a live track (starting or
         restarting it), every live track's for the others.
@@ -222,8 +228,9 @@ class PoseTracker:
             poses: the poses the pipeline returned for `boxes()`'s boxes.
             K: (3, 3) camera matrix [px] they were decoded with.
             width, height: the frame size [px].
-            image: (height, width, 3) uint8 BGR frame the poses come from (the pipeline's
-                prepared frame), for the appearance check; without it the check is skipped.
+            image: (height, width, 3) uint8 BGR undistorted frame the poses come from (the
+                pipeline's `last_image`), for the appearance check; without it the check is
+                skipped.
 
         Returns:
             The tracks lost in this frame.

@@ -102,8 +102,8 @@ def run(args: argparse.Namespace) -> int:
                 poses = pipeline.process(frame, visible)
             else:
                 poses = pipeline.process(frame, tracker.boxes(visible if frame.index == 0 else []))
-                h, w = frame.image.shape[:2]
-                tracker.update(poses, pipeline.last_K, w, h, image=pipeline.last_image)
+                tracker.update(poses, pipeline.last_K, *pipeline.last_size,
+                               image=pipeline.last_image if tracker.needs_image else None)
                 # scored like the per-frame boxes: every visible object once, a lost one a miss
                 seen = {p.obj_id for p in poses}
                 missed = [obj_id for obj_id, _ in visible if obj_id not in seen]

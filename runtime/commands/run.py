@@ -280,8 +280,8 @@ def run(args: argparse.Namespace) -> int:
                 raise PoselectrError(f"frame {frame.index}: {e}") from None
             lost = []
             if tracker is not None:
-                h, w = pipeline.last_image.shape[:2]
-                lost = tracker.update(poses, pipeline.last_K, w, h, image=pipeline.last_image)
+                lost = tracker.update(poses, pipeline.last_K, *pipeline.last_size,
+                                      image=pipeline.last_image if tracker.needs_image else None)
             timings = pipeline.last_timings
             if out is not None:
                 record = {

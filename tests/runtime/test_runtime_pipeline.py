@@ -55,6 +55,28 @@ def test_round_trip_through_the_pipeline(model_factory, helpers, scene):
     assert "1 frames, 2 crops" in pipe.stats.summary() and pipe.stats.fps > 0
 
 
+def test_the_whole_frame_is_undistorted_only_when_shown(model_factory, helpers, scene, monkeypatch):
+    """Poses need only the crops undistorted; `last_image` (Rerun, overlays) undistorts the whole
+    frame on its first read, once per frame, and gives what `Undistorter` gives."""
+    from runtime import preprocess
+
+    meta = helpers.make_metadata(32, (4,), translation="site")
+    cam = CameraIntrinsics(K=K, dist=[-0.2, 0.05, 0.0, 0.0, 0.0], width=640, height=480)
+    table = code_for(scene["R"][0], scene["t"][0], K, scene["box"][0], meta.crop_scale)[None]
+    pipe = PosePipeline(PoseSession(model_factory(table, meta)), cam)
+    calls = []
+    whole = preprocess.Undistorter.__call__
+    monkeypatch.setattr(preprocess.Undistorter, "__call__", lambda self, im: calls.append(1) or whole(self, im))
+    image = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    (pose,) = pipe.process(image, [(4, scene["box"][0])])
+    assert pose.valid and calls == [] and pipe.last_size == (640, 480)
+    np.testing.assert_array_equal(pipe.last_image, preprocess.Undistorter(cam)(image))
+    assert pipe.last_image is pipe.last_image  # cached
+    assert len(calls) == 2  # one for the pipeline's frame, one for the reference
+    pipe.process(image, [(4, scene["box"][0])])
+    assert len(calls) == 2
+
+
 def test_absolute_mode_ignores_the_box(model_factory, helpers, scene):
     meta = helpers.make_metadata(16, (1,), translation="absolute")
     R, t = scene["R"][0], scene["t"][0]

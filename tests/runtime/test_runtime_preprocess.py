@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from runtime.geometry import crop_matrix
 from runtime.intrinsics import CameraIntrinsics
 from runtime.preprocess import (
     FrameError,
@@ -132,6 +133,57 @@ def test_undistortion_moves_points_to_the_pinhole_projection():
     assert np.hypot(xs.mean() - ideal[0], ys.mean() - ideal[1]) < 1.0
     und(img)
     assert list(und._maps) == [(640, 480)]  # maps computed once for the frame size
+
+
+def test_crops_are_undistorted_alone_as_the_whole_frame_would_be(helpers):
+    """The runtime undistorts only its crops: each equals the crop of the undistorted frame up
+    to one interpolation (the whole-frame path resamples twice); past the undistorted frame's
+    edge it shows what the sensor saw there (black where it saw nothing); and a dot of the
+    distorted frame lands where the pinhole model puts it."""
+    dist = np.array([-0.3, 0.1, 0.001, -0.002, 0.0])
+    cam = CameraIntrinsics(K=K, dist=dist, width=640, height=480)
+    rng = np.random.default_rng(0)
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (0, 0), 4.0)
+    frame = np.maximum(frame, 1)  # black means "not seen" only
+    und = Undistorter(cam)
+    whole = und(frame)
+    seen_beyond = []
+    for sq in (np.array([420.0, 140.0, 150.0]), np.array([610.0, 30.0, 120.0]),
+               np.array([800.0, -100.0, 200.0])):
+        a = und.crop(frame, sq, 64).astype(int)
+        b = crop(whole, sq, 64).astype(int)
+        both = (a > 0) & (b > 0)
+        if both.any():
+            assert np.abs(a - b)[both].mean() < 0.5 and np.abs(a - b)[both].max() <= 3
+        assert ((b > 0) & (a == 0)).mean() < 0.01  # all the whole-frame path shows, and more
+        seen_beyond.append(((a > 0) & (b == 0)).mean())
+    assert seen_beyond[0] == 0 and seen_beyond[1] > 0.3  # barrel: the sensor saw past the edge
+    assert (a == 0).mean() > 0.9  # far outside: nothing seen, black
+    X = np.array([[0.25, -0.18, 0.5]])
+    distorted, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, dist)
+    dot = np.zeros((480, 640, 3), np.uint8)
+    cv2.circle(dot, tuple(int(round(v)) for v in distorted.reshape(2)), 3, (255, 255, 255), -1)
+    ideal = (K @ X[0])[:2] / X[0, 2]
+    sq = np.array([ideal[0] + 7.0, ideal[1] - 5.0, 64.0])  # the dot off the crop's centre
+    out = und.crop(dot, sq, 128)
+    ys, xs = np.nonzero(out[..., 0] > 128)
+    want = crop_matrix(sq, 128) @ np.array([ideal[0], ideal[1], 1.0])
+    assert np.hypot(xs.mean() - want[0], ys.mean() - want[1]) < 2.0  # 1 px of the frame
+    assert list(und._maps) == [(640, 480)]  # crops build no whole-frame tables of their own
+
+
+def test_preprocessor_undistorts_crops_not_frames(helpers):
+    dist = np.array([-0.3, 0.1, 0.0, 0.0, 0.0])
+    cam = CameraIntrinsics(K=K, dist=dist, width=640, height=480)
+    frame = np.random.default_rng(1).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    pre = Preprocessor(helpers.make_metadata(32), cam)
+    prepared = pre.prepare_frame(frame)
+    assert prepared is frame  # no whole-frame remap for the crops' sake
+    batch, squares = pre.crop_boxes(prepared, [(400.0, 100.0, 60.0, 50.0)])
+    plain, _ = Preprocessor(helpers.make_metadata(32)).crop_boxes(
+        Undistorter(cam)(frame), [(400.0, 100.0, 60.0, 50.0)])
+    assert np.abs(batch - plain).mean() < 0.5 * np.abs(plain).mean()  # same picture
+    np.testing.assert_array_equal(pre.undistort_frame(prepared), Undistorter(cam)(frame))
 
 
 def test_undistortion_uses_scaled_intrinsics_and_skips_zero_distortion():
