@@ -15,6 +15,10 @@ table gives each one's crops/s and its ratio to today's pipeline measured in thi
   (`--online-max-faces 4000`): for scanned meshes such as LM-O's (12-46k faces each).
 * `online-lite0-coord`: `online-lite0` with the training-only coordinate head (`--coord-weight
   1`): depth rendered and read back, per-cell targets, the head and its loss.
+* `online-lite0-unfolded`, `online-lite0-coord-unfolded`: the same with the frozen prefix's
+  BatchNorms run as BatchNorms (the trainer folds them into the convolutions since Dec 17).
+* `online-lite0-coord-reuse3`: `online-lite0-coord` cutting 3 crops from each rendered object
+  instead of 2 (`--online-reuse 3`).
 
 Usage: python -m benchmarks.train_throughput --data data/synth [--steps 60] [--only NAME,...]
 (run it on an otherwise idle machine: it owns both cores).
@@ -37,6 +41,12 @@ CONFIGS = {
                             max_faces=4000),
     "online-lite0-coord": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False, loss="pm",
                                coord=True),
+    "online-lite0-unfolded": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False,
+                                  loss="pm", fold=False),
+    "online-lite0-coord-unfolded": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False,
+                                        loss="pm", coord=True, fold=False),
+    "online-lite0-coord-reuse3": dict(data="online", backbone="efficientnet_lite0", freeze=5, bf16=False,
+                                      loss="pm", coord=True, reuse=3),
 }
 
 
@@ -73,7 +83,7 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
         params, K, w, h, k = scene_distribution(root)
         coord_grid = 2 * cfg.model.grid_size(before_distill=True) if c.get("coord") else 0
         ds = OnlineCropDataset(meshes, mesh_ids, length=n, K=K, width=w, height=h,
-                               objects_per_image=k, scene=params, crops_per_object=2,
+                               objects_per_image=k, scene=params, crops_per_object=c.get("reuse", 2),
                                coord_grid=coord_grid, seed=0)
     loader = DataLoader(ds, batch_size=bs, shuffle=c["data"] == "png", drop_last=True,
                         num_workers=workers, worker_init_fn=worker_init_fn,
@@ -84,6 +94,7 @@ def measure(root: str, name: str, steps: int, warmup: int, workers: int, threads
         model.coord_head = CoordinateHead(cfg.model.dim, cfg.model.num_objects)
     if c["freeze"]:
         model.backbone.freeze(c["freeze"])
+        model.backbone.fold_frozen = c.get("fold", True)
     model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4, fused=True)
     objects = tuple(reader.objects[i].info() for i in ids)

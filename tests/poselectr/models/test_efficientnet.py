@@ -73,6 +73,50 @@ def test_freeze_stops_gradients_and_keeps_batchnorm_statistics():
     assert not torch.equal(before["_blocks.5._bn1.running_mean"], after["_blocks.5._bn1.running_mean"])
 
 
+def _pretrained_frozen(blocks: int = 5) -> EfficientNetLite:
+    net = EfficientNetLite()
+    load_lite0_weights(net)
+    net.freeze(blocks)
+    return net.train().to(memory_format=torch.channels_last)
+
+
+def test_folded_frozen_prefix_computes_what_the_batchnorms_do():
+    """Training runs the frozen stem and blocks with their BatchNorms folded into the convs:
+    the same features and the same gradients for the trainable blocks, no new state-dict keys
+    or parameters."""
+    net = _pretrained_frozen()
+    keys = list(net.state_dict())
+    x = torch.randn(4, 3, 128, 128).contiguous(memory_format=torch.channels_last)
+    outs, grads = [], []
+    for fold in (False, True):
+        net.fold_frozen = fold
+        net.zero_grad()
+        y = net(x)
+        y.square().mean().backward()
+        outs.append(y.detach())
+        grads.append(net._blocks[5]._depthwise_conv.weight.grad.clone())
+    assert (outs[0] - outs[1]).abs().max() < 1e-4 * outs[0].abs().max()
+    assert (grads[0] - grads[1]).abs().max() < 1e-3 * grads[0].abs().max()
+    assert list(net.state_dict()) == keys
+    assert sum(p.numel() for p in net.parameters()) == sum(
+        p.numel() for p in EfficientNetLite().parameters())
+
+
+def test_folded_prefix_follows_new_weights():
+    """Loading other weights after freezing (a resume does) rebuilds the folded prefix."""
+    net = _pretrained_frozen()
+    x = torch.randn(2, 3, 64, 64).contiguous(memory_format=torch.channels_last)
+    net.eval()
+    net(x)  # builds the folded prefix from the pretrained weights
+    other = {k: (v + 0.05 * torch.randn_like(v)) if v.is_floating_point() and "running_var" not in k
+             else v for k, v in net.state_dict().items()}
+    net.load_state_dict(other)
+    folded = net(x)
+    net.fold_frozen = False
+    plain = net(x)
+    assert (folded - plain).abs().max() < 1e-4 * plain.abs().max()
+
+
 def test_bad_weight_files_are_named(tmp_path):
     net = EfficientNetLite()
     with pytest.raises(PoselectrError, match="do not exist"):
