@@ -95,7 +95,10 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         out_dir: where `last.pt`, `best.pt`, `metrics.jsonl` and `curves.png` go.
         resume: continue from `out_dir/last.pt`.
         checkpoint_every: also checkpoint every N steps inside an epoch (0: end of epoch only).
-        time_budget_s: stop cleanly (checkpoint written) once this much wall time is spent.
+        time_budget_s: stop cleanly (checkpoint written) once this much wall time is spent,
+            counted over the whole run: a resumed run goes on with what its checkpoint left of
+            it (the time after the checkpoint a kill lost is spent again), and returns at once
+            when nothing is left.
         backbone_weights: ImageNet weights to start the backbone from: a torchvision ResNet
             state dict, or for EfficientNet-Lite0 its .pth ("default": the installed wheel's).
         symmetries: obj_id -> (R (S, 3, 3), t (S, 3) [m]) symmetry transforms for the `pm` loss
@@ -145,6 +148,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tc.lr_decay)
     start_epoch, start_step, history = 0, 0, []
     resumed_sums: dict | None = None
+    spent_before = 0.0  # wall time [s] the run had spent before this process (resume)
     best, stale = -math.inf, 0
     last_path = out / "last.pt"
     if resume:
@@ -166,6 +170,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         start_epoch, start_step = ck["epoch"], ck["step_in_epoch"]
         history, best, stale = ck["history"], ck["best_metric"], ck["stale_epochs"]
         resumed_sums = ck.get("epoch_sums") if start_step else None
+        spent_before = float(ck.get("elapsed_s", 0.0))
         torch.set_rng_state(ck["torch_rng"])
         if rank == 0:
             log.info("resumed from %s at epoch %d step %d", last_path, start_epoch, start_step)
@@ -199,6 +204,11 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         raise PoselectrError(f"training set of {len(train_set)} crops is smaller than one batch "
                              f"of {tc.batch_size}; lower --batch-size or add data")
     t_start = time.perf_counter()
+    if time_budget_s and spent_before >= time_budget_s:
+        if rank == 0:
+            log.info("the run already spent its time budget (%.0f of %.0f s) before this resume; "
+                     "nothing to train (raise --time-budget to go on)", spent_before, time_budget_s)
+        return TrainResult(best, start_epoch, history, last_path)
 
     def snapshot(epoch: int, step: int, sums: dict | None = None) -> dict:
         return {
@@ -207,6 +217,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             "scheduler": sched.state_dict(), "epoch": epoch, "step_in_epoch": step,
             "history": history, "best_metric": best, "stale_epochs": stale,
             "torch_rng": torch.get_rng_state(), "objects": [o.__dict__ for o in objects],
+            "elapsed_s": spent_before + time.perf_counter() - t_start,
             **({"ema": ema.state_dict()} if ema is not None else {}),
         }
 
@@ -267,7 +278,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{sums['loss'] / seen:.4f}")
-            over_budget = time_budget_s and time.perf_counter() - t_start > time_budget_s
+            over_budget = time_budget_s and spent_before + time.perf_counter() - t_start > time_budget_s
             if rank == 0 and ((checkpoint_every and step % checkpoint_every == 0) or over_budget):
                 save_checkpoint(last_path, snapshot(epoch, step, {
                     **sums, "seen": seen, "time": time.perf_counter() - t_epoch}))

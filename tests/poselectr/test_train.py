@@ -58,6 +58,10 @@ def test_resume_mid_epoch_matches_uninterrupted_run(small_bop, tmp_path):
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--time-budget", "1e-9"]) == 0
     ck = load_checkpoint(cut / "last.pt")
     assert (ck["epoch"], ck["step_in_epoch"]) == (0, 1)
+    # the budget counts over the whole run: resumed with the same budget, it is already spent
+    assert ck["elapsed_s"] > 0
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--resume", "--time-budget", "1e-9"]) == 0
+    assert (load_checkpoint(cut / "last.pt")["step_in_epoch"]) == 1
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--resume"]) == 0
     assert _losses(_history(cut)) == _losses(_history(full))
     a = load_checkpoint(full / "last.pt")["model"]
