@@ -1,0 +1,54 @@
+"""What limits a model's ADD(-S): its rotation or its translation. Scores each crop three ways:
+as predicted, with the true rotation (only the translation's error left), and with the true
+translation (only the rotation's), per object.
+
+Runs a checkpoint over the crops of a split (validation scenes, to choose what to work on; never
+the test split for choices) and prints ADD(-S) 0.1d for each of the three, per object and mean.
+
+Usage: python -m benchmarks.error_budget --checkpoint poselectr/assets/edge.pt --data data/synth
+       [--split train] [--limit 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="BOP root")
+    p.add_argument("--split", default="train", help="default: train (the validation scenes of an online run)")
+    p.add_argument("--limit", type=int, default=0, help="a fixed random subset of crops (0: all)")
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args(argv)
+
+    import torch
+
+    from poselectr.checkpoint import model_from_checkpoint
+    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
+
+    torch.set_num_threads(a.threads)
+    model, cfg, ck = model_from_checkpoint(a.checkpoint)
+    es = evaluation_set(a.data, a.split, objects_from_checkpoint(ck), cfg.model.input_size,
+                        cfg.model.translation, cfg.model.rotation, limit=a.limit, seed=0)
+    records = es.predict(torch_predictor(model))
+    ways = {
+        "as predicted": es.score(records),
+        "true rotation (translation's error only)": es.score([replace(r, R_est=r.R_gt) for r in records]),
+        "true translation (rotation's error only)": es.score([replace(r, t_est=r.t_gt) for r in records]),
+    }
+    names = list(next(iter(ways.values()))["per_object"])
+    print(f"{a.checkpoint} on {a.data}/{a.split}: {len(records)} crops, ADD(-S) 0.1d [%]\n")
+    print("| object | " + " | ".join(ways) + " |")
+    print("|---|" + "---:|" * len(ways))
+    for name in names:
+        print(f"| {name} | " + " | ".join(f"{w['per_object'][name]['add_or_adds']:.1f}" for w in ways.values()) + " |")
+    print("| **mean** | " + " | ".join(f"**{w['mean']['add_or_adds']:.1f}**" for w in ways.values()) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
