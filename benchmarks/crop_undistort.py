@@ -2,12 +2,14 @@
 
     python -m benchmarks.crop_undistort [--runs 500] [--size 128] [--frame 640x480]
 
-The runtime (runtime/preprocess.py) undistorts every frame with one `cv2.remap` over all of it,
-then `cv2.warpAffine`s each box to an S x S crop. For one 128x128 crop of a 640x480 frame the
-remap resamples 19x the pixels the network will see. The alternative samples the distorted
-frame once, straight into the crop: for each crop pixel, the undistorted frame point it shows
-(the inverse crop affine), pushed through the lens model (K, dist) to where it lies in the
-distorted frame; one `cv2.remap` of S x S. Same geometry, one interpolation instead of two.
+Until Dec 17 the runtime (runtime/preprocess.py) undistorted every frame with one `cv2.remap`
+over all of it, then `cv2.warpAffine`d each box to an S x S crop: for one 128x128 crop of a
+640x480 frame the remap resamples 19x the pixels the network will see. The alternatives sample
+the distorted frame once, straight into the crop: for each crop pixel, the undistorted frame
+point it shows (the inverse crop affine), pushed through the lens model (K, dist) to where it
+lies in the distorted frame; one `cv2.remap` of S x S. Two ways to build those maps: in numpy
+(5 coefficients), and OpenCV's `initUndistortRectifyMap` asked for an S x S image seen by the
+crop's camera (the crop affine times K; every distortion model), which the runtime now uses.
 
 Prints the time of each path per box (interleaved runs) and how far their crops differ (mean
 and max absolute 8-bit difference, which a single resampling instead of two makes nonzero).
@@ -75,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         m1, m2 = cv2.initUndistortRectifyMap(K, dist, None, K_crop, (a.size, a.size), cv2.CV_16SC2)
         return cv2.remap(frame, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
-    paths = {"full-frame remap + warpAffine (runtime today)": full, "crop-only remap": direct,
-             "crop-only, crop camera maps": crop_camera}
+    paths = {"full-frame remap + warpAffine (the runtime before)": full, "crop-only remap": direct,
+             "crop-only, crop camera maps (the runtime now)": crop_camera}
     times = {k: [] for k in paths}
     for _ in range(20):
         for f in paths.values():
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     diff_cam = np.abs(full().astype(np.int16) - crop_camera().astype(np.int16))
     base = np.median(times[next(iter(paths))])
     print(f"### {W}x{H} frame, one {a.size}x{a.size} crop, OpenCV threads {a.threads}, {a.runs} interleaved runs\n")
-    print("| path | p50 ms | p90 ms | x today |")
+    print("| path | p50 ms | p90 ms | x before |")
     print("|---|---:|---:|---:|")
     for k, v in times.items():
         print(f"| {k} | {np.median(v):.3f} | {np.percentile(v, 90):.3f} | {np.median(v) / base:.2f} |")

@@ -378,8 +378,8 @@ def build_from_source(
             its obj_index from the detection's object id. None: one crop of the whole frame per
             frame, with the obj_index cycling over the model's objects so every object's index
             reaches the quantizer.
-        intrinsics: `runtime.intrinsics.CameraIntrinsics`; when given, frames are undistorted
-            first, as the runtime does with the same camera.
+        intrinsics: `runtime.intrinsics.CameraIntrinsics`; when given, each crop is
+            undistorted, as the runtime does with the same camera.
         every: use every n-th frame (neighbouring video frames add little range information).
         max_items: stop after this many crops.
         overwrite: replace an existing set.

@@ -171,6 +171,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         history, best, stale = ck["history"], ck["best_metric"], ck["stale_epochs"]
         resumed_sums = ck.get("epoch_sums") if start_step else None
         spent_before = float(ck.get("elapsed_s", 0.0))
+        if "elapsed_s" not in ck and time_budget_s and rank == 0:
+            log.info("%s predates time accounting: this resume gets the whole --time-budget again",
+                     last_path)
         torch.set_rng_state(ck["torch_rng"])
         if rank == 0:
             log.info("resumed from %s at epoch %d step %d", last_path, start_epoch, start_step)
@@ -204,7 +207,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         raise PoselectrError(f"training set of {len(train_set)} crops is smaller than one batch "
                              f"of {tc.batch_size}; lower --batch-size or add data")
     t_start = time.perf_counter()
-    if time_budget_s and spent_before >= time_budget_s:
+    if time_budget_s and spent_before >= time_budget_s and start_epoch < tc.epochs:
         if rank == 0:
             log.info("the run already spent its time budget (%.0f of %.0f s) before this resume; "
                      "nothing to train (raise --time-budget to go on)", spent_before, time_budget_s)

@@ -88,7 +88,7 @@ class PosePipeline:
         session: the loaded model.
         intrinsics: the camera; scaled to each frame's size (same aspect ratio). When None,
             each frame must carry its own K (synthetic sources) and is not undistorted.
-        undistort: undistort frames before cropping (skip for already rectified images).
+        undistort: undistort each crop (and `last_image`); skip for already rectified images.
 
     Attributes:
         stats: running timings.
@@ -96,7 +96,8 @@ class PosePipeline:
         last_image: the latest frame, undistorted, BGR uint8 (H, W, 3): what the poses and
             boxes refer to. Only the crops are undistorted to estimate poses; the whole frame is
             undistorted on the first read of this attribute, so a loop that never shows frames
-            never pays for it.
+            never pays for it. That read samples the array given to `process` (uint8 BGR frames
+            are not copied): do not write into it before reading `last_image`.
         last_size: (width, height) [px] of the latest frame.
         last_K: (3, 3) camera matrix [px] the latest poses were decoded with.
     """

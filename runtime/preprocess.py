@@ -12,8 +12,7 @@ Boxes are (x, y, w, h) [px] in the (undistorted) frame; each becomes the square 
 ``geometry.square_box(x, y, w, h, crop_scale)`` that training used. Undistortion keeps K as the
 new camera matrix, so the same K decodes poses and box coordinates barely move for mild lenses.
 Only the crops are undistorted (`Undistorter.crop`); the whole frame only when something shows
-it. Crop pixels the camera did not see are black (past the undistorted frame's edge a crop
-still shows what a barrel-distorted sensor saw there).
+it. Crop pixels outside the (undistorted) frame are black.
 """
 
 from __future__ import annotations
@@ -128,6 +127,11 @@ class Undistorter:
             cam = self._cams[(width, height)] = self.intrinsics.scaled_to(width, height)
         return cam
 
+    def check_frame(self, width: int, height: int) -> None:
+        """Raise now what undistorting a frame of this size would raise (FrameError,
+        IntrinsicsError), so that a frame with no box still gets its error in its turn."""
+        self._distorting(width, height)
+
     def _distorting(self, width: int, height: int) -> CameraIntrinsics | None:
         """The frame size's camera when it has distortion to remove, else None."""
         cam = self.intrinsics_for(width, height)
@@ -160,15 +164,26 @@ class Undistorter:
 
         Equals ``crop(self(image), square, size)`` up to interpolation (one resampling instead of
         two): OpenCV builds the maps of an S x S image seen by the crop's camera, the crop
-        affine times K, so its full distortion model applies unchanged.
+        affine times K, so its full distortion model applies unchanged. Crop pixels beyond the
+        undistorted frame's W x H are black, as in the whole-frame path and in training crops
+        (a barrel lens saw something there, but its polynomial, past the calibrated field,
+        can fold back and show mirrored pixels).
         """
         h, w = image.shape[:2]
         cam = self._distorting(w, h)
         if cam is None:
             return crop(image, square, size)
-        K_crop = np.vstack([crop_matrix(square, size), [0.0, 0.0, 1.0]]) @ cam.K
+        A = crop_matrix(square, size)
+        K_crop = np.vstack([A, [0.0, 0.0, 1.0]]) @ cam.K
         m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, K_crop, (size, size), cv2.CV_16SC2)
-        return cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out = cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        # the frame [-0.5, W - 0.5] x [-0.5, H - 0.5] is an axis-aligned rectangle in the crop
+        lo = np.ceil(A[:, 2] + A[0, 0] * -0.5).astype(int)
+        hi = np.floor(A[:, 2] + A[0, 0] * (np.array([w, h]) - 0.5)).astype(int) + 1
+        (x0, y0), (x1, y1) = np.clip(lo, 0, size), np.clip(hi, 0, size)
+        if (x0, y0, x1, y1) != (0, 0, size, size):
+            out[:y0], out[y1:], out[:, :x0], out[:, x1:] = 0, 0, 0, 0
+        return out
 
 
 def check_box(box: Sequence[float], width: int, height: int) -> Box:
@@ -248,8 +263,12 @@ class Preprocessor:
 
     def prepare_frame(self, image: np.ndarray) -> np.ndarray:
         """Check and convert a frame -> (H, W, 3) uint8 BGR, still distorted: `crop_boxes`
-        undistorts only the crops, and `undistort_frame` the whole frame for display."""
-        return to_bgr_uint8(image)
+        undistorts only the crops, and `undistort_frame` the whole frame for display. A uint8
+        BGR frame comes back as the same array, not a copy."""
+        image = to_bgr_uint8(image)
+        if self.undistorter is not None:
+            self.undistorter.check_frame(image.shape[1], image.shape[0])
+        return image
 
     def undistort_frame(self, image: np.ndarray) -> np.ndarray:
         """A prepared (H, W, 3) frame undistorted whole (itself without undistortion)."""

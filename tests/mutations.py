@@ -142,11 +142,28 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "undistort-full-size-k",
         "runtime/preprocess.py",
-        "maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)",
-        "maps = cv2.initUndistortRectifyMap(self.intrinsics.K, cam.dist, None, self.intrinsics.K,"
-        " (w, h), cv2.CV_16SC2)",
+        "                cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)",
+        "                self.intrinsics.K, cam.dist, None, self.intrinsics.K, (w, h), cv2.CV_16SC2)",
         ["tests/runtime/test_runtime_preprocess.py"],
         "remap tables built from the full-resolution K instead of the intrinsics scaled to the frame",
+    ),
+    Mutant(
+        "crop-undistort-full-size-k",
+        "runtime/preprocess.py",
+        "K_crop = np.vstack([A, [0.0, 0.0, 1.0]]) @ cam.K\n"
+        "        m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist,",
+        "K_crop = np.vstack([A, [0.0, 0.0, 1.0]]) @ self.intrinsics.K\n"
+        "        m1, m2 = cv2.initUndistortRectifyMap(self.intrinsics.K, cam.dist,",
+        ["tests/runtime/test_runtime_preprocess.py"],
+        "crops undistorted with the full-resolution K instead of the intrinsics scaled to the frame",
+    ),
+    Mutant(
+        "crop-undistort-no-frame-edge",
+        "runtime/preprocess.py",
+        "        if (x0, y0, x1, y1) != (0, 0, size, size):",
+        "        if False:",
+        ["tests/runtime/test_runtime_preprocess.py"],
+        "crop pixels beyond the undistorted frame show what the lens polynomial maps there, not black",
     ),
     Mutant(
         "sparsemax-steps-maximum",

@@ -87,8 +87,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=200,
                    help="also checkpoint every N steps inside an epoch (0: end of epoch only)")
     p.add_argument("--time-budget", type=float, default=0.0,
-                   help="stop cleanly after this many minutes of the run in all (checkpoint "
-                        "written); a --resume goes on with what is left of them")
+                   help="stop cleanly after this many minutes of training in all (from the first "
+                        "step, validation included; checkpoint written); a --resume goes on with "
+                        "what is left of them")
     p.add_argument("--no-progress", action="store_true")
 
 

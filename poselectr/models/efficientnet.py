@@ -116,7 +116,7 @@ class EfficientNetLite(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         k = self.frozen_blocks
-        if k >= 0 and self.fold_frozen and not torch.jit.is_tracing():
+        if k >= 0 and self.fold_frozen and not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
             with torch.no_grad():
                 x = self._folded_prefix()(x)
         else:
@@ -146,9 +146,14 @@ class EfficientNetLite(nn.Module):
 
     def _folded_prefix(self) -> nn.Module:
         """The frozen stem and blocks with each BatchNorm folded into its convolution, rebuilt
-        whenever their weights change (a resume, `load_state_dict`, a deep copy)."""
-        tensors = [t for m in self._frozen_modules() for t in (*m.parameters(), *m.buffers())]
-        key = tuple((t.data_ptr(), t._version) for t in tensors)
+        whenever their weights change (a resume, `load_state_dict`, a deep copy, `.to()`).
+
+        Keyed on the parameters' storage and version counters and the buffers' storage only:
+        `load_state_dict` writes parameters and statistics together, while DDP's buffer
+        broadcast rewrites the (identical) statistics at every step, which must not rebuild."""
+        modules = self._frozen_modules()
+        key = (tuple((p.data_ptr(), p._version) for m in modules for p in m.parameters())
+               + tuple(b.data_ptr() for m in modules for b in m.buffers()))
         if self._folded[0] != key:
             # kept in a tuple, not as a submodule: no new state-dict keys, no new parameters
             self._folded = (key, _fold_batchnorms(self._stem_pad, self._conv_stem, self._bn0,
@@ -168,16 +173,12 @@ class EfficientNetLite(nn.Module):
 
 
 def _folded_conv(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
-    """conv then bn (eval mode) as one biased conv, in the conv's memory format."""
-    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
-                    conv.padding, groups=conv.groups, bias=True)
-    fmt = torch.channels_last if conv.weight.is_contiguous(memory_format=torch.channels_last) \
-        and not conv.weight.is_contiguous() else torch.contiguous_format
-    out.weight = nn.Parameter((conv.weight * scale.reshape(-1, 1, 1, 1)).detach()
-                              .contiguous(memory_format=fmt), requires_grad=False)
-    out.bias = nn.Parameter((bn.bias - bn.running_mean * scale).detach(), requires_grad=False)
-    return out
+    """conv then bn (eval-mode statistics) as one biased conv, in the conv's memory format.
+    torch's own fusion: it copies the conv instead of building a new one, so no initialiser
+    draws from the global RNG that training's seeds and exact resume rely on."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    return fuse_conv_bn_eval(conv.eval(), bn.eval())
 
 
 def _fold_batchnorms(stem_pad: nn.Module, stem: nn.Conv2d, stem_bn: nn.BatchNorm2d, act: nn.Module,

@@ -62,6 +62,10 @@ def test_resume_mid_epoch_matches_uninterrupted_run(small_bop, tmp_path):
     assert ck["elapsed_s"] > 0
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--resume", "--time-budget", "1e-9"]) == 0
     assert (load_checkpoint(cut / "last.pt")["step_in_epoch"]) == 1
+    # ... and with a hair more than was spent, one more step uses it up
+    more = f"{(ck['elapsed_s'] + 1e-6) / 60:.12f}"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--resume", "--time-budget", more]) == 0
+    assert (load_checkpoint(cut / "last.pt")["step_in_epoch"]) == 2
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(cut), "--resume"]) == 0
     assert _losses(_history(cut)) == _losses(_history(full))
     a = load_checkpoint(full / "last.pt")["model"]

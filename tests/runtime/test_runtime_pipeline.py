@@ -73,8 +73,10 @@ def test_the_whole_frame_is_undistorted_only_when_shown(model_factory, helpers, 
     np.testing.assert_array_equal(pipe.last_image, preprocess.Undistorter(cam)(image))
     assert pipe.last_image is pipe.last_image  # cached
     assert len(calls) == 2  # one for the pipeline's frame, one for the reference
-    pipe.process(image, [(4, scene["box"][0])])
-    assert len(calls) == 2
+    other = np.random.default_rng(1).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    pipe.process(other, [(4, scene["box"][0])])
+    assert len(calls) == 2  # a new frame: nothing undistorted until it is shown
+    np.testing.assert_array_equal(pipe.last_image, preprocess.Undistorter(cam)(other))
 
 
 def test_absolute_mode_ignores_the_box(model_factory, helpers, scene):

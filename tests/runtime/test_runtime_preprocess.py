@@ -137,17 +137,15 @@ def test_undistortion_moves_points_to_the_pinhole_projection():
 
 def test_crops_are_undistorted_alone_as_the_whole_frame_would_be(helpers):
     """The runtime undistorts only its crops: each equals the crop of the undistorted frame up
-    to one interpolation (the whole-frame path resamples twice); past the undistorted frame's
-    edge it shows what the sensor saw there (black where it saw nothing); and a dot of the
-    distorted frame lands where the pinhole model puts it."""
+    to one interpolation (the whole-frame path resamples twice), black beyond the frame's edge
+    as there, and a dot of the distorted frame lands where the pinhole model puts it."""
     dist = np.array([-0.3, 0.1, 0.001, -0.002, 0.0])
     cam = CameraIntrinsics(K=K, dist=dist, width=640, height=480)
     rng = np.random.default_rng(0)
     frame = cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (0, 0), 4.0)
-    frame = np.maximum(frame, 1)  # black means "not seen" only
+    frame = np.maximum(frame, 1)  # black means "outside" only
     und = Undistorter(cam)
     whole = und(frame)
-    seen_beyond = []
     for sq in (np.array([420.0, 140.0, 150.0]), np.array([610.0, 30.0, 120.0]),
                np.array([800.0, -100.0, 200.0])):
         a = und.crop(frame, sq, 64).astype(int)
@@ -155,10 +153,8 @@ def test_crops_are_undistorted_alone_as_the_whole_frame_would_be(helpers):
         both = (a > 0) & (b > 0)
         if both.any():
             assert np.abs(a - b)[both].mean() < 0.5 and np.abs(a - b)[both].max() <= 3
-        assert ((b > 0) & (a == 0)).mean() < 0.01  # all the whole-frame path shows, and more
-        seen_beyond.append(((a > 0) & (b == 0)).mean())
-    assert seen_beyond[0] == 0 and seen_beyond[1] > 0.3  # barrel: the sensor saw past the edge
-    assert (a == 0).mean() > 0.9  # far outside: nothing seen, black
+        assert ((a == 0) == (b == 0)).mean() > 0.97  # black where the frame ends, in both
+    assert (a == 0).mean() > 0.9  # far outside the frame: black, not the lens polynomial folded
     X = np.array([[0.25, -0.18, 0.5]])
     distorted, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, dist)
     dot = np.zeros((480, 640, 3), np.uint8)
@@ -170,6 +166,21 @@ def test_crops_are_undistorted_alone_as_the_whole_frame_would_be(helpers):
     want = crop_matrix(sq, 128) @ np.array([ideal[0], ideal[1], 1.0])
     assert np.hypot(xs.mean() - want[0], ys.mean() - want[1]) < 2.0  # 1 px of the frame
     assert list(und._maps) == [(640, 480)]  # crops build no whole-frame tables of their own
+
+
+def test_half_size_crops_are_undistorted_with_the_half_size_camera():
+    """A camera calibrated at 640x480 filming 320x240: the crop path scales K as the
+    whole-frame path does (a crop built with the full-size K lands pixels off)."""
+    dist = np.array([-0.25, 0.08, 0.0, 0.0, 0.0])
+    cam = CameraIntrinsics(K=K, dist=dist, width=640, height=480)
+    rng = np.random.default_rng(2)
+    frame = np.maximum(cv2.GaussianBlur(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8), (0, 0), 2.0), 1)
+    und = Undistorter(cam)
+    sq = np.array([270.0, 50.0, 60.0])  # near the corner, where the two cameras disagree most
+    a = und.crop(frame, sq, 64).astype(int)
+    b = crop(und(frame), sq, 64).astype(int)
+    both = (a > 0) & (b > 0)
+    assert both.mean() > 0.5 and np.abs(a - b)[both].mean() < 1.0
 
 
 def test_preprocessor_undistorts_crops_not_frames(helpers):

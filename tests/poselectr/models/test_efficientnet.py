@@ -93,6 +93,7 @@ def test_folded_frozen_prefix_computes_what_the_batchnorms_do():
         net.zero_grad()
         y = net(x)
         y.square().mean().backward()
+        assert (net._folded[1] is not None) == fold  # the folded path is the one taken
         outs.append(y.detach())
         grads.append(net._blocks[5]._depthwise_conv.weight.grad.clone())
     assert (outs[0] - outs[1]).abs().max() < 1e-4 * outs[0].abs().max()
