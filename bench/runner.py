@@ -49,7 +49,7 @@ class Bench:
             r["accuracy_add_s_0.1d"] = (accuracy or {}).get(r["backend"], {}).get("mean_add_or_adds")
         probe = self.probes(machine) if not a.no_probe else {"skipped": "--no-probe"}
         efficiency = efficiency_table(rows, breakdown, machine, probe)
-        e2e = self.end_to_end(files) if a.e2e_frames else []
+        e2e = self.end_to_end(files, backends) if a.e2e_frames else []
         scaling = self.scaling() if not a.no_scaling else {}
         sizes = {k: Path(v).stat().st_size for k, v in files.items()}
         report: dict[str, Any] = {
@@ -182,15 +182,20 @@ class Bench:
             r["speedup_vs_torch"] = 1 / r["ratio_vs_torch"] if r["ratio_vs_torch"] else None
         return rows
 
-    def end_to_end(self, files: dict[str, Path]) -> list[dict]:
+    def end_to_end(self, files: dict[str, Path], backends: list[str]) -> list[dict]:
+        """The runtime pipeline frame to pose on ONNX Runtime, and on OpenVINO int8 (tracked,
+        undistorting) when that backend is measured too (`poselectr run --backend openvino`)."""
         a = self.args
-        plan = [(p, t, True, False) for p in ("int8", "fp32") for t in a.threads]
-        plan.append(("int8", max(a.threads), False, False))
-        plan.append(("int8", max(a.threads), True, True))  # tracking on, as `poselectr run` runs live
-        workers = [Worker(f"e2e-ort-{p}-t{t}-{'undistort' if u else 'rectified'}{'-tracked' if k else ''}",
+        plan = [("ort", p, t, True, False) for p in ("int8", "fp32") for t in a.threads]
+        plan.append(("ort", "int8", max(a.threads), False, False))
+        plan.append(("ort", "int8", max(a.threads), True, True))  # tracking on, as `poselectr run` runs live
+        if "openvino-int8" in backends:
+            plan.append(("openvino", "int8", max(a.threads), True, True))
+        workers = [Worker(f"e2e-{r}-{p}-t{t}-{'undistort' if u else 'rectified'}{'-tracked' if k else ''}",
                           {"setup": "pipeline", "path": str(files[p]), "threads": t, "undistort": u,
-                           "track": k, "backend": f"ort-{p}"}, self.logs)
-                   for p, t, u, k in plan]
+                           "track": k, "backend": f"{r}-{p}",
+                           "runtime": "openvino" if r == "openvino" else "onnxruntime"}, self.logs)
+                   for r, p, t, u, k in plan]
         rows = []
         for w in self._run(workers, a.e2e_frames, warmup=max(a.warmup, 10)):
             lat = latency_stats(w.rounds)

@@ -106,20 +106,22 @@ def _setup_openvino(spec: dict):
 
 
 def _setup_pipeline(spec: dict):
-    """The runtime pipeline on synthetic 640x480 frames, one box, optionally undistorting, and
-    optionally with the pose tracker in the loop (`spec["track"]`: each frame's box comes from
-    the last pose, as `poselectr run --track` does; on these noise frames a track may be dropped
-    and restarted from the box, which costs the same work)."""
+    """The runtime pipeline on synthetic 640x480 frames, one box, on `spec["runtime"]`
+    (onnxruntime, the default, or openvino), optionally undistorting, and optionally with the pose
+    tracker in the loop (`spec["track"]`: each frame's box comes from the last pose, as
+    `poselectr run --track` does; on these noise frames a track may be dropped and restarted from
+    the box, which costs the same work)."""
     import cv2
     import numpy as np
 
     from runtime.intrinsics import CameraIntrinsics
     from runtime.pipeline import STAGES, PosePipeline
-    from runtime.session import PoseSession
+    from runtime.session import open_session
     from runtime.tracking import PoseTracker
 
     info = {"rss_after_import_mb": _status_mb("VmRSS")}
-    sess = PoseSession(spec["path"], threads=spec["threads"])
+    sess = open_session(spec["path"], spec.get("runtime", "onnxruntime"), threads=spec["threads"])
+    info["session"] = type(sess).__name__
     W, H = 640, 480
     K = np.array([[600.0, 0, W / 2], [0, 600.0, H / 2], [0, 0, 1]])
     cam = CameraIntrinsics(K, np.array([-0.12, 0.05, 0.001, -0.001, 0.0]), W, H)

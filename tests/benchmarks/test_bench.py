@@ -151,6 +151,24 @@ def test_end_to_end(report):
         assert "640x480" in e["frame"]
 
 
+def test_end_to_end_on_openvino(report):
+    """The runtime pipeline, tracked, on OpenVINO (`poselectr run --backend openvino`): the row
+    bench adds when it measures openvino-int8."""
+    pytest.importorskip("openvino")  # the openvino extra; .ci/run installs it
+    from bench.setups import SETUPS
+
+    _, out = report
+    spec = {"setup": "pipeline", "path": str(out / "model.int8.onnx"), "threads": 1, "undistort": True,
+            "track": True, "backend": "openvino-int8", "runtime": "openvino"}
+    fn, info, (final, warm) = SETUPS["pipeline"](spec)
+    warm()
+    for _ in range(3):
+        fn()
+    stages = final()["stage_ms"]
+    assert info["frame"].endswith(", tracked") and stages["inference"] > 0 and stages["preprocess"] > 0
+    assert info["session"] == "OpenVinoSession"
+
+
 def test_scaling(report):
     rep, _ = report
     sc = rep["scaling"]
