@@ -17,24 +17,12 @@ from dataclasses import replace
 
 
 def main(argv: list[str] | None = None) -> int:
+    from benchmarks._split_records import add_split_args, split_records
+
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--data", required=True, help="BOP root")
-    p.add_argument("--split", default="train", help="default: train (the validation scenes of an online run)")
-    p.add_argument("--limit", type=int, default=0, help="a fixed random subset of crops (0: all)")
-    p.add_argument("--threads", type=int, default=2)
+    add_split_args(p, limit=0)
     a = p.parse_args(argv)
-
-    import torch
-
-    from poselectr.checkpoint import model_from_checkpoint
-    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
-
-    torch.set_num_threads(a.threads)
-    model, cfg, ck = model_from_checkpoint(a.checkpoint)
-    es = evaluation_set(a.data, a.split, objects_from_checkpoint(ck), cfg.model.input_size,
-                        cfg.model.translation, cfg.model.rotation, limit=a.limit, seed=0)
-    records = es.predict(torch_predictor(model))
+    es, records = split_records(a)
     ways = {
         "as predicted": es.score(records),
         "true rotation (translation's error only)": es.score([replace(r, R_est=r.R_gt) for r in records]),
