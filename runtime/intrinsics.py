@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import PoselectrError
+from runtime.errors import PoselectrError, first_line
 
 # Lengths cv2.initUndistortRectifyMap accepts (0 means no distortion).
 DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
@@ -253,7 +253,7 @@ def _cv_detail(e: Exception) -> str:
     """OpenCV's message without its source-file prefix (the binding wraps some in SystemError)."""
     if isinstance(e, SystemError) and (e.__cause__ or e.__context__):
         e = e.__cause__ or e.__context__
-    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    text = first_line(e)
     m = re.search(r"error: \(-?\d+:[^)]*\) (.*)", text)
     return m.group(1).strip() if m else text
 

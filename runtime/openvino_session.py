@@ -5,6 +5,12 @@ exposes ONNX metadata_props as the model's rt_info "framework" entries) and the 
 and batching (`PoseSession.infer`). Settings: one stream, latency hint, `threads` threads, and
 inference precision fp32: on CPUs with AMX or AVX512_BF16 OpenVINO would otherwise run the float
 parts of a model in bf16, which moves poses by millimetres.
+
+A model exported with a dynamic batch axis is compiled once per batch size it is run at, with that
+size fixed (up to `STATIC_BATCHES` sizes, then one dynamic compile for the rest): OpenVINO's CPU
+plugin runs a dynamic-shape graph through per-call shape inference and allocation, which cost
+0.55 ms of a 2.5 ms batch-1 call of the edge int8 model here (dynamic 2.45-2.66 ms vs static
+1.90-2.08 ms, 1 thread); a live loop runs at one size, so it pays one compile (about 0.5 s).
 """
 
 from __future__ import annotations
@@ -14,9 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.errors import first_line
 from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE
 from runtime.model_file import parse_metadata
 from runtime.session import ModelLoadError, PoseSession
+
+STATIC_BATCHES = 4
 
 
 class OpenVinoSession(PoseSession):
@@ -39,9 +48,8 @@ class OpenVinoSession(PoseSession):
         try:
             model = core.read_model(str(self.path))
         except Exception as e:  # OpenVINO raises RuntimeError subclasses with long C++ traces
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise ModelLoadError(f"{self.path} is not a loadable ONNX model for OpenVINO {ov.get_version()}: "
-                                 f"{first}") from None
+                                 f"{first_line(e)}") from None
         props = {}
         if model.has_rt_info(["framework", METADATA_KEY]):
             props[METADATA_KEY] = model.get_rt_info(["framework", METADATA_KEY]).astype(str)
@@ -54,17 +62,42 @@ class OpenVinoSession(PoseSession):
                                  f"and returns '{OUTPUT_POSE}' (inputs: {sorted(names)})")
         batch = model.input(INPUT_IMAGE).get_partial_shape()[0]
         self.batch_size = batch.get_length() if batch.is_static else None
-        config = {"INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-                  "INFERENCE_PRECISION_HINT": "f32"}
-        self._compiled = core.compile_model(model, "CPU", config)
-        self._request = self._compiled.create_infer_request()
-        self._output = self._compiled.output(OUTPUT_POSE)
+        self._core = core
+        self._model = model
+        self._config = {"INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+                        "INFERENCE_PRECISION_HINT": "f32"}
+        # batch size (None: the graph's own shapes) -> (infer request, pose output port)
+        self._requests: dict[int | None, tuple] = {}
+        # compiled now, so that a graph OpenVINO cannot compile fails here and the first frame of a
+        # live loop (batch 1) does not pay for it
+        self._request_for(None if self.batch_size is not None else 1)
         self.providers = ["openvino:CPU"]
 
+    def _request_for(self, batch: int | None) -> tuple:
+        """The infer request of a compile with batch `batch` fixed (None: the file's shapes)."""
+        if batch not in self._requests:
+            model = self._model
+            if batch is not None:
+                model = model.clone()
+                S = self.input_size
+                model.reshape({INPUT_IMAGE: [batch, 3, S, S], INPUT_OBJECT: [batch]})
+            try:
+                compiled = self._core.compile_model(model, "CPU", self._config)
+            except Exception as e:
+                raise ModelLoadError(f"OpenVINO cannot compile {self.path} for the CPU"
+                                     f"{'' if batch is None else f' at batch {batch}'}: {first_line(e)}") from None
+            self._requests[batch] = (compiled.create_infer_request(), compiled.output(OUTPUT_POSE))
+        return self._requests[batch]
+
     def _run(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
-        result = self._request.infer({INPUT_IMAGE: images, INPUT_OBJECT: obj_index})
-        pose = np.asarray(result[self._output])
+        B = images.shape[0]
+        fixed = sum(k is not None for k in self._requests)
+        key = B if self.batch_size is None and (B in self._requests or fixed < STATIC_BATCHES) else None
+        request, output = self._request_for(key)
+        result = request.infer({INPUT_IMAGE: images, INPUT_OBJECT: obj_index})
+        pose = np.asarray(result[output])
         if pose.shape != (images.shape[0], 12):
             raise ModelLoadError(f"{self.path}: output '{OUTPUT_POSE}' has shape {pose.shape} for a batch of "
                                  f"{images.shape[0]}, expected ({images.shape[0]}, 12)")
         return pose.astype(np.float32, copy=True)  # the request reuses its output buffer
+

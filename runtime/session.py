@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from runtime.errors import PoselectrError
+from runtime.errors import PoselectrError, first_line
 from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, MetadataError, ModelMetadata
 from runtime.model_file import parse_metadata
 
@@ -98,10 +98,9 @@ class PoseSession:
                 str(self.path), sess_options=options, providers=providers
             )
         except _ort_errors() as e:
-            detail = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise ModelLoadError(
                 f"{self.path} is not a loadable ONNX model (truncated, not ONNX, or needs a newer "
-                f"onnxruntime than {ort.__version__}); onnxruntime says: {detail}"
+                f"onnxruntime than {ort.__version__}); onnxruntime says: {first_line(e)}"
             ) from None
         self.providers = list(self._session.get_providers())
         self.metadata = self._read_metadata()

@@ -351,6 +351,14 @@ MUTANTS: list[Mutant] = [
         "the distilling conv is quantized again, and OpenVINO's int8 outputs drift 4.5x ORT's",
     ),
     Mutant(
+        "openvino-dynamic-batch-1",
+        "runtime/openvino_session.py",
+        "                model.reshape({INPUT_IMAGE: [batch, 3, S, S], INPUT_OBJECT: [batch]})",
+        "                pass",
+        ["tests/runtime/test_openvino_session.py::test_a_dynamic_batch_file_runs_compiled_at_fixed_batch_sizes"],
+        "a dynamic-batch file runs on dynamic-shape compiles, 0.55 ms a call slower at batch 1",
+    ),
+    Mutant(
         "eval-misses-ignored",
         "poselectr/evaluate.py",
         "missed = np.full(misses.get(obj_id, 0), np.inf)",

@@ -77,6 +77,26 @@ print(json.dumps({"same_meta": ov_s.metadata == ort_s.metadata, "providers": ov_
     assert "obj_index values must lie" in r["refused"]
 
 
+def test_a_dynamic_batch_file_runs_compiled_at_fixed_batch_sizes(exported):
+    """A live loop runs at batch 1 on a graph compiled with that size fixed (OpenVINO's dynamic
+    shapes cost 0.55 ms a call, module doc); more sizes than `STATIC_BATCHES` still run, on one
+    dynamic compile, and every size gives the poses of one batch run at once."""
+    r = _child("""
+from runtime.openvino_session import STATIC_BATCHES
+s = open_session(fp32, "openvino", threads=1)
+images, idx = crops(data, s)
+whole = s.infer(images, idx)
+live = s._requests[1][0].model_inputs[0].get_partial_shape()
+sizes = list(range(1, STATIC_BATCHES + 3))
+diff = max(float(np.abs(s.infer(images[:b], idx[:b]) - whole[:b]).max()) for b in sizes)
+print(json.dumps({"live_static": live.is_static, "live": str(live), "diff": diff,
+                  "static": sorted(k for k in s._requests if k is not None), "dynamic": None in s._requests}))
+""", fp32=exported["fp32"], data=exported["data"])
+    assert r["live_static"] and r["live"].startswith("[1,3,"), r["live"]
+    assert r["diff"] < 1e-4
+    assert len(r["static"]) == 4 and 1 in r["static"] and r["dynamic"]
+
+
 def test_openvino_int8_drifts_no_more_than_onnxruntime_int8(exported):
     """With the distilling conv kept float (the default), OpenVINO's int8 outputs are as close
     to fp32 as ONNX Runtime's; quantizing that conv made them 4.5x further (export/quantize.py)."""
