@@ -11,7 +11,7 @@ SCHEMA = "poselectr-bench-1"
 TARGETS = {  # the deployment speed targets: edge preset, batch 1, 2 threads
     "int8_vs_torch": 0.20,
     "int8_vs_ort_fp32": 0.40,
-    "e2e_fps": 150.0,
+    "e2e_fps": 400.0,  # frame to pose, one object, tracked (issue 15; it was 150)
     "vnni_fraction": 0.50,
     "int8_file_ratio": 0.30,
 }
@@ -32,22 +32,27 @@ def targets(report: dict) -> list[dict]:
     def p10_ratio(a, b):
         return a["latency_ms"]["p10"] / b["latency_ms"]["p10"] if a and b else None
 
-    i8, tf, of = get.get("ort-int8"), get.get("torch-fp32"), get.get("ort-fp32")
-    add("ort-int8 / torch-fp32 latency (paired p50)", i8 and tf and i8["ratio_vs_torch"],
-        TARGETS["int8_vs_torch"], "<=", p10_ratio(i8, tf))
-    add("ort-int8 / ort-fp32 latency (paired p50)", i8 and of and i8["ratio_vs_ort_fp32"],
-        TARGETS["int8_vs_ort_fp32"], "<=", p10_ratio(i8, of))
-    e2e = sorted((e for e in report["e2e"]
-                  if e["backend"] == "ort-int8" and e["threads"] == threads and e["undistort"]),
-                 key=lambda e: not e.get("tracked"))  # the tracked row when there is one
-    label = "tracking, " if e2e and e2e[0].get("tracked") else ""
-    add(f"end-to-end FPS (ort-int8, undistortion, {label}1 object)", e2e[0]["fps"] if e2e else None,
-        TARGETS["e2e_fps"], ">=", 1e3 / e2e[0]["frame_ms"]["p10"] if e2e else None)
-    eff = [e for e in report["efficiency"]["rows"]
-           if e["backend"] == "ort-int8" and e["threads"] == threads and e["batch"] == 1]
-    frac = eff[0]["fraction_vnni_peak"] if eff else None
-    add("ort-int8 int8 ops/s / VNNI peak", frac, TARGETS["vnni_fraction"], ">=",
-        frac * i8["latency_ms"]["p50"] / i8["latency_ms"]["p10"] if frac and i8 else None)
+    tf, of = get.get("torch-fp32"), get.get("ort-fp32")
+    for backend in ("ort-int8", "openvino-int8"):  # each int8 backend measured: the best one counts
+        i8 = get.get(backend)
+        if backend != "ort-int8" and i8 is None:
+            continue
+        add(f"{backend} / torch-fp32 latency (paired p50)", i8 and tf and i8["ratio_vs_torch"],
+            TARGETS["int8_vs_torch"], "<=", p10_ratio(i8, tf))
+        add(f"{backend} / ort-fp32 latency (paired p50)", i8 and of and i8["ratio_vs_ort_fp32"],
+            TARGETS["int8_vs_ort_fp32"], "<=", p10_ratio(i8, of))
+        e2e = sorted((e for e in report["e2e"]
+                      if e["backend"] == backend and e["threads"] == threads and e["undistort"]),
+                     key=lambda e: not e.get("tracked"))  # the tracked row when there is one
+        if e2e or backend == "ort-int8":
+            label = "tracking, " if e2e and e2e[0].get("tracked") else ""
+            add(f"end-to-end FPS ({backend}, undistortion, {label}1 object)", e2e[0]["fps"] if e2e else None,
+                TARGETS["e2e_fps"], ">=", 1e3 / e2e[0]["frame_ms"]["p10"] if e2e else None)
+        eff = [e for e in report["efficiency"]["rows"]
+               if e["backend"] == backend and e["threads"] == threads and e["batch"] == 1]
+        frac = eff[0]["fraction_vnni_peak"] if eff else None
+        add(f"{backend} int8 ops/s / VNNI peak", frac, TARGETS["vnni_fraction"], ">=",
+            frac * i8["latency_ms"]["p50"] / i8["latency_ms"]["p10"] if frac and i8 else None)
     add("int8 file / fp32 file", report["model"]["file_ratio_int8_vs_fp32"],
         TARGETS["int8_file_ratio"], "<=")
     return out

@@ -125,6 +125,33 @@ def test_efficiency_probe_and_targets(report):
         assert t["met"] is expect, t  # met says what the value and the goal say
 
 
+def test_targets_count_every_int8_backend_measured():
+    """The targets are for the best backend, so OpenVINO int8 gets its own rows when measured
+    (and none when it is not), each row judged by its own value."""
+    from bench.report import TARGETS, targets
+
+    def row(backend, p50, vs_torch, vs_ort):
+        return {"backend": backend, "batch": 1, "threads": 2, "ratio_vs_torch": vs_torch,
+                "ratio_vs_ort_fp32": vs_ort, "latency_ms": {"p50": p50, "p10": p50 * 0.9}}
+
+    def e2e(backend, fps):
+        return {"backend": backend, "threads": 2, "undistort": True, "tracked": True, "fps": fps,
+                "frame_ms": {"p10": 900 / fps}}
+
+    rows = [row("torch-fp32", 10.0, 1.0, 3.0), row("ort-fp32", 3.0, 0.3, 1.0), row("ort-int8", 2.5, 0.25, 0.8)]
+    rep = {"backends": rows, "e2e": [e2e("ort-int8", 300.0)], "efficiency": {"rows": []},
+           "model": {"file_ratio_int8_vs_fp32": 0.36}}
+    assert not any("openvino" in t["target"] for t in targets(rep))
+    rep["backends"] = rows + [row("openvino-int8", 1.8, 0.18, 0.6)]
+    rep["e2e"] = [e2e("ort-int8", 300.0), e2e("openvino-int8", 450.0)]
+    got = {t["target"]: t for t in targets(rep)}
+    assert got["openvino-int8 / torch-fp32 latency (paired p50)"]["met"] is True
+    assert got["ort-int8 / torch-fp32 latency (paired p50)"]["met"] is False
+    fps = got["end-to-end FPS (openvino-int8, undistortion, tracking, 1 object)"]
+    assert fps["value"] == 450.0 and fps["met"] is (450.0 >= TARGETS["e2e_fps"])
+    assert got["end-to-end FPS (ort-int8, undistortion, tracking, 1 object)"]["value"] == 300.0
+
+
 def test_paired_ratio_is_a_over_b_per_round():
     from bench.stats import paired_ratio
 
