@@ -74,6 +74,9 @@ class ModelConfig:
     num_objects: int = 1
     translation: str = "site"
     rotation: str = "allocentric"
+    # Also feed the backbone's stride-8 features into the token grid (EfficientNet-Lite0 only;
+    # see `PoseLecTr.grid`): a finer view of the object's outline, for its apparent size (depth).
+    fine_features: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("backbone", self.backbone, BACKBONES)
@@ -85,6 +88,9 @@ class ModelConfig:
             raise ConfigError(f"output_stride must be 16 or 32, got {self.output_stride}")
         if self.backbone_stages not in (3, 4):
             raise ConfigError(f"backbone_stages must be 3 or 4, got {self.backbone_stages}")
+        if self.fine_features and self.backbone != "efficientnet_lite0":
+            raise ConfigError("fine_features (--fine-features) is built for the efficientnet_lite0 backbone; "
+                              f"not for {self.backbone}")
         if self.backbone == "efficientnet_lite0" and self.output_stride != 16:
             raise ConfigError("the EfficientNet-Lite0 backbone is cut at output stride 16; set 16")
         if self.backbone_stages == 3 and self.output_stride != 16:

@@ -29,6 +29,7 @@ from poselectr.losses import CoordinateLoss, point_matching_loss, pose_loss, sta
 from poselectr.models import build_model
 from poselectr.models.coord_head import PREFIX as COORD_PREFIX
 from poselectr.models.coord_head import CoordinateHead, without_coordinate_head
+from poselectr.models.poselectr import FINE_PREFIX
 from runtime.errors import PoselectrError
 
 log = logging.getLogger("poselectr.train")
@@ -375,7 +376,9 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
 
     The checkpoint's model config must equal `cfg.model`, except for the number of objects: a
     model of other objects (the built-ins' edge model for LM-O, say) gives every tensor but the
-    per-object output layer, which keeps its fresh identity-pose initialisation.
+    per-object output layer, which keeps its fresh identity-pose initialisation. And a model
+    without `fine_features` may start one with it: the branch starts at zero, so the new model
+    computes exactly the old one's poses until it trains.
 
     The training-only coordinate head (if attached) always starts fresh, whether or not the
     checkpoint's run trained one.
@@ -386,7 +389,10 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
     """
     ck = load_checkpoint(path)
     theirs = ck["config_obj"].model
-    if replace(theirs, num_objects=cfg.model.num_objects) != cfg.model:
+    # a model without the fine-features branch starts one with it: the branch starts at zero
+    grown = cfg.model.fine_features and not theirs.fine_features
+    if replace(theirs, num_objects=cfg.model.num_objects, fine_features=cfg.model.fine_features) != cfg.model \
+            or (theirs.fine_features and not cfg.model.fine_features):
         raise PoselectrError(f"--init {path}: that checkpoint is a different model "
                              f"({ck['config_obj'].preset}/{ck['config_obj'].variant}); pass the same "
                              "--preset/--variant/--backbone it was trained with")
@@ -394,7 +400,8 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
     state = without_coordinate_head(ck["model"])
     if theirs.num_objects == cfg.model.num_objects:
         missing, unexpected = model.load_state_dict(state, strict=False)
-        if unexpected or any(not k.startswith(COORD_PREFIX) for k in missing):
+        if unexpected or any(not (k.startswith(COORD_PREFIX) or (grown and k.startswith(FINE_PREFIX)))
+                             for k in missing):
             raise PoselectrError(f"--init {path}: weights do not fit this model (missing {missing[:4]}, "
                                  f"unexpected {unexpected[:4]})")
         return sorted(missing)

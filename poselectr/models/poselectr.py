@@ -10,10 +10,12 @@ from torch import nn
 from poselectr.config import ModelConfig
 from poselectr.layers import AttentionBlock, DistillingLayer, PolynomialGraphConv
 from poselectr.layers.positional import sincos_2d
-from poselectr.models.efficientnet import LITE0_STRIDE16_BLOCKS, EfficientNetLite
+from poselectr.models.efficientnet import LITE0_STRIDE8_BLOCKS, LITE0_STRIDE16_BLOCKS, EfficientNetLite
 from poselectr.models.head import PoseHead
 from poselectr.models.resnet import ResNet
 from runtime.errors import PoselectrError
+
+FINE_PREFIX = "fine_proj."  # state-dict keys of the fine-features branch
 
 
 class PoseLecTr(nn.Module):
@@ -25,13 +27,20 @@ class PoseLecTr(nn.Module):
 
     def __init__(
         self, *, backbone: nn.Module, dim: int, grid: int, stages: nn.ModuleList,
-        graph: nn.ModuleList, head: PoseHead, input_size: int,
+        graph: nn.ModuleList, head: PoseHead, input_size: int, fine_features: bool = False,
     ) -> None:
         super().__init__()
         self.backbone = backbone
         self.proj = nn.Sequential(
             nn.Conv2d(backbone.out_channels, dim, 1, bias=False), nn.BatchNorm2d(dim)
         )
+        # `fine_features`: the stride-8 map (B, C8, 2h, 2w), each 2x2 block of cells stacked into
+        # one cell (space to depth), projected and added to the token grid. Zero at the start,
+        # so a model trained without it (`--init`) starts as exactly that model.
+        self.fine_proj: nn.Conv2d | None = None
+        if fine_features:
+            self.fine_proj = nn.Conv2d(4 * backbone.channels_after(LITE0_STRIDE8_BLOCKS), dim, 1, bias=False)
+            nn.init.zeros_(self.fine_proj.weight)
         self.register_buffer("pos", sincos_2d(grid, grid, dim), persistent=False)
         self.stages = stages
         self.graph = graph
@@ -56,7 +65,8 @@ class PoseLecTr(nn.Module):
         return self.nodes(self.grid(image))
 
     def grid(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) crops -> (B, D, S/16, S/16) projected backbone features."""
+        """(B, 3, S, S) crops -> (B, D, S/16, S/16) projected backbone features (with
+        `fine_proj`, plus the projected stride-8 features)."""
         if image.dim() != 4 or image.shape[1] != 3:
             raise PoselectrError(f"expected images (B, 3, H, W), got shape {tuple(image.shape)}")
         if image.shape[-2:] != (self.input_size, self.input_size):
@@ -64,7 +74,10 @@ class PoseLecTr(nn.Module):
                 f"expected {self.input_size}x{self.input_size} crops, got "
                 f"{image.shape[-2]}x{image.shape[-1]}; resize to the preset's input size"
             )
-        return self.proj(self.backbone(image))
+        if self.fine_proj is None:
+            return self.proj(self.backbone(image))
+        coarse, fine = self.backbone(image, tap=LITE0_STRIDE8_BLOCKS)
+        return self.proj(coarse) + self.fine_proj(nn.functional.pixel_unshuffle(fine, 2))
 
     def nodes(self, x: torch.Tensor) -> torch.Tensor:
         """(B, D, h, w) projected grid -> (B, N, D) graph-node features (attention, distilling,
@@ -110,4 +123,4 @@ def build_model(cfg: ModelConfig) -> PoseLecTr:
                     num_objects=cfg.num_objects)
     return PoseLecTr(backbone=backbone, dim=cfg.dim, grid=cfg.grid_size(before_distill=True),
                      stages=nn.ModuleList(stages), graph=nn.ModuleList(graph), head=head,
-                     input_size=cfg.input_size)
+                     input_size=cfg.input_size, fine_features=cfg.fine_features)

@@ -198,3 +198,25 @@ def test_export_out_must_be_an_onnx_file_path(tmp_path, capsys):
     for out, words in [(tmp_path, "is a folder; give a file path"), (tmp_path / "m.pt", "ending in .onnx")]:
         assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(out)]) == 2
         assert words in capsys.readouterr().err
+
+
+def test_a_model_with_fine_features_exports_and_matches_torch(tmp_path):
+    import onnxruntime as ort
+
+    cfg = make_config("edge", input_size=64, dim=32, heads=2, head_hidden=32, num_objects=2, fine_features=True)
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    with torch.no_grad():
+        model.fine_proj.weight.normal_(0, 0.2)  # not the zero start: the branch must count
+        model.head.out.weight.normal_(0, 0.5)  # outputs that depend on the features
+    _, meta = _tiny()
+    export_onnx(model, meta, tmp_path / "fine.onnx")
+    x, idx = torch.randn(3, 3, 64, 64), torch.tensor([0, 1, 1])
+    sess = ort.InferenceSession(str(tmp_path / "fine.onnx"), providers=["CPUExecutionProvider"])
+    (out,) = sess.run(None, {"image": x.numpy(), "obj_index": idx.numpy()})
+    with torch.no_grad():
+        ref = model(x, idx).numpy()
+        model.fine_proj.weight.zero_()
+        plain = model(x, idx).numpy()
+    assert np.abs(out - ref).max() < 1e-4
+    assert np.abs(out - plain).max() > 1e-3  # the exported graph carries the branch (10x the match tolerance)

@@ -128,6 +128,26 @@ def test_init_starts_from_a_checkpoint_with_a_fresh_schedule(small_bop, tmp_path
     assert "different model" in capsys.readouterr().err
 
 
+def test_init_grows_the_fine_features_branch_from_zero_and_refuses_to_drop_it(small_bop, tmp_path, capsys):
+    from poselectr.models.poselectr import FINE_PREFIX
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
+    start = load_checkpoint(first / "best.pt")["model"]
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(second), "--epochs", "1", "--fine-features",
+                 "--init", str(first / "best.pt"), "--lr", "0", "--pm-rotation", "raw"]) == 0
+    ck = load_checkpoint(second / "last.pt")
+    assert ck["config_obj"].model.fine_features
+    assert all(torch.equal(ck["model"][k], v) for k, v in start.items()
+               if "running" not in k and "num_batches" not in k)
+    fine = {k: v for k, v in ck["model"].items() if k.startswith(FINE_PREFIX)}
+    assert list(fine) == ["fine_proj.weight"] and not fine["fine_proj.weight"].any()
+    # a model with the branch cannot start one without it: its weights would be lost
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(tmp_path / "x"), "--epochs", "1",
+                 "--init", str(second / "last.pt")]) == 2
+    assert "different model" in capsys.readouterr().err
+
+
 def test_init_from_a_model_of_other_objects_keeps_all_but_the_output_layer(small_bop, tmp_path):
     from dataclasses import replace
 

@@ -103,3 +103,31 @@ def test_coordinate_head_reads_the_backbone_grid_and_leaves_the_pose_alone():
     # its loss trains the backbone the pose reads
     dense.sum().backward()
     assert model.proj[0].weight.grad.abs().sum() > 0
+
+
+def test_fine_features_start_as_the_model_without_them_and_then_read_the_stride_8_map():
+    from poselectr.models.efficientnet import LITE0_STRIDE8_BLOCKS
+
+    torch.manual_seed(0)
+    plain = build_model(make_config("edge", num_objects=3).model).eval()
+    fine = build_model(make_config("edge", num_objects=3, fine_features=True).model).eval()
+    missing, unexpected = fine.load_state_dict(plain.state_dict(), strict=False)
+    assert missing == ["fine_proj.weight"] and not unexpected
+    x, idx = torch.randn(2, 3, 128, 128), torch.tensor([0, 2])
+    for frozen in (-1, 5):  # whole, and with the folded frozen prefix the trainer runs
+        if frozen >= 0:
+            plain.backbone.freeze(frozen), fine.backbone.freeze(frozen)
+        assert torch.equal(plain.grid(x), fine.grid(x))
+    coarse, tapped = fine.backbone(x, tap=LITE0_STRIDE8_BLOCKS)
+    assert tapped.shape == (2, 40, 16, 16) and torch.equal(coarse, plain.backbone(x))
+    with torch.no_grad():
+        fine.fine_proj.weight.normal_(0, 0.1)
+    # the branch adds the projected 2x2 cell stacks of the stride-8 map to the grid
+    added = fine.fine_proj(torch.nn.functional.pixel_unshuffle(tapped, 2))
+    assert torch.allclose(fine.grid(x), plain.grid(x) + added, atol=1e-5)
+    assert added.abs().max() > 1e-3
+    fine.train()
+    fine(x, idx).sum().backward()
+    assert fine.fine_proj.weight.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match="fine_features"):
+        make_config("edge", backbone="resnet18", fine_features=True)
