@@ -359,6 +359,16 @@ MUTANTS: list[Mutant] = [
         "a dynamic-batch file runs on dynamic-shape compiles, 0.55 ms a call slower at batch 1",
     ),
     Mutant(
+        "fine-features-dropped",
+        "poselectr/models/poselectr.py",
+        "        return self.proj(coarse) + self.fine_proj(nn.functional.pixel_unshuffle(fine, 2))",
+        "        return self.proj(coarse)",
+        ["tests/poselectr/models/test_poselectr_model.py::"
+         "test_fine_features_start_as_the_model_without_them_and_then_read_the_stride_8_map",
+         "tests/export/test_export_onnx.py::test_a_model_with_fine_features_exports_and_matches_torch"],
+        "--fine-features builds the branch but the grid never adds it",
+    ),
+    Mutant(
         "eval-misses-ignored",
         "poselectr/evaluate.py",
         "missed = np.full(misses.get(obj_id, 0), np.inf)",
