@@ -10,7 +10,7 @@ A model exported with a dynamic batch axis is compiled once per batch size it is
 size fixed (up to `STATIC_BATCHES` sizes, then one dynamic compile for the rest): OpenVINO's CPU
 plugin runs a dynamic-shape graph through per-call shape inference and allocation, which cost
 0.55 ms of a 2.5 ms batch-1 call of the edge int8 model here (dynamic 2.45-2.66 ms vs static
-1.90-2.08 ms, 1 thread); a live loop runs at one size, so it pays one compile (about 0.5 s).
+1.90-2.08 ms, 1 thread); a live loop runs at one size, so it pays one compile (0.7 s measured).
 """
 
 from __future__ import annotations
