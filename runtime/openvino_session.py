@@ -91,8 +91,10 @@ class OpenVinoSession(PoseSession):
 
     def _run(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
         B = images.shape[0]
-        fixed = sum(k is not None for k in self._requests)
-        key = B if self.batch_size is None and (B in self._requests or fixed < STATIC_BATCHES) else None
+        key = None
+        if self.batch_size is None and (B in self._requests  # the live loop: one lookup per frame
+                                        or sum(k is not None for k in self._requests) < STATIC_BATCHES):
+            key = B
         request, output = self._request_for(key)
         result = request.infer({INPUT_IMAGE: images, INPUT_OBJECT: obj_index})
         pose = np.asarray(result[output])
