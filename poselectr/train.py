@@ -243,6 +243,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         step = sampler.skip_batches
         bar = _progress(progress and rank == 0, total=steps_per_epoch, initial=step,
                         desc=f"epoch {epoch + 1}/{tc.epochs}")
+        over_budget = False
         for batch in loader:
             if step >= steps_per_epoch:
                 break
@@ -286,12 +287,14 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             if rank == 0 and ((checkpoint_every and step % checkpoint_every == 0) or over_budget):
                 save_checkpoint(last_path, snapshot(epoch, step, {
                     **sums, "seen": seen, "time": time.perf_counter() - t_epoch}))
-            if over_budget:
+            if over_budget and step < steps_per_epoch:
                 if bar is not None:
                     bar.close()
                 log.info("time budget of %.0f s reached at epoch %d step %d; checkpoint saved",
                          time_budget_s, epoch + 1, step)
                 return TrainResult(best, epoch, history, last_path)
+            if over_budget:
+                break  # the epoch is complete: validate it (it may be the best) before stopping
         if bar is not None:
             bar.close()
         sched.step()
@@ -322,6 +325,11 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             plot_curves(history, out / "curves.png")
             log.info("epoch %d: loss %.4f, val ADD(-S) %.1f%%, %.0f crops/s", epoch + 1,
                      entry["loss"], entry["val_add_or_adds"], entry["crops_per_s"])
+        if over_budget:
+            if rank == 0:
+                log.info("time budget of %.0f s reached at the end of epoch %d; checkpoint saved",
+                         time_budget_s, epoch + 1)
+            return TrainResult(best, len(history), history, last_path)
         if tc.early_stop_patience and stale >= tc.early_stop_patience:
             stopped_early = True
             break

@@ -42,6 +42,18 @@ def test_train_writes_checkpoints_log_and_curves(small_bop, tmp_path, capsys):
     assert not list(out.glob(".*.tmp"))  # no temporary files left behind
 
 
+def test_budget_reached_at_an_epochs_last_step_still_validates_that_epoch(small_bop, tmp_path):
+    # A complete epoch cut off unvalidated would be lost to best.pt (the shipped stage 2 once
+    # ran out at the last step of its sixth epoch and kept the fifth).
+    out = tmp_path / "cut"
+    one_step = [*TRAIN, "--steps-per-epoch", "1"]
+    assert main([*one_step, "--data", str(small_bop), "--out", str(out), "--time-budget", "1e-9"]) == 0
+    assert [json.loads(x)["epoch"] for x in (out / "metrics.jsonl").read_text().splitlines()] == [1]
+    assert load_checkpoint(out / "best.pt")["epoch"] == 1
+    ck = load_checkpoint(out / "last.pt")
+    assert (ck["epoch"], ck["step_in_epoch"]) == (1, 0)  # epoch 2 not started
+
+
 def test_summary_names_the_epoch_best_pt_holds():
     from poselectr.commands.train import best_summary
 
