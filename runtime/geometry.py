@@ -44,10 +44,19 @@ def ray_rotation(t: np.ndarray) -> np.ndarray:
     t = np.asarray(t, dtype=np.float64)
     d = t / np.linalg.norm(t, axis=-1, keepdims=True)
     vx, vy, c = -d[..., 1], d[..., 0], d[..., 2]  # v = z x d, |v| = sin, c = cos
-    zero = np.zeros_like(c)
-    k = np.stack([np.stack([zero, zero, vy], -1), np.stack([zero, zero, -vx], -1),
-                  np.stack([-vy, vx, zero], -1)], -2)
-    return np.eye(3) + k + (k @ k) / (1.0 + c)[..., None, None]
+    # Rodrigues, R = I + [v]x + [v]x^2 / (1 + c) = c I + [v]x + v v^T / (1 + c), written entry by
+    # entry: the live loop decodes one pose per frame, where each numpy call's overhead counts
+    f = 1.0 / (1.0 + c)
+    R = np.empty(d.shape[:-1] + (3, 3))
+    R[..., 0, 0] = c + f * vx * vx
+    R[..., 0, 1] = R[..., 1, 0] = f * vx * vy
+    R[..., 0, 2] = vy
+    R[..., 1, 1] = c + f * vy * vy
+    R[..., 1, 2] = -vx
+    R[..., 2, 0] = -vy
+    R[..., 2, 1] = vx
+    R[..., 2, 2] = c
+    return R
 
 
 def encode_rotation(R: np.ndarray, t: np.ndarray, mode: str = "allocentric") -> np.ndarray:
@@ -98,10 +107,12 @@ def project_to_so3(m: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(m)):
         raise ValueError("rotation output contains NaN or inf; the model output is not a pose")
     u, _, vt = np.linalg.svd(m)
-    det = np.linalg.det(u @ vt)
-    d = np.ones(m.shape[:-1])
-    d[..., 2] = np.sign(det) + (det == 0)
-    return (u * d[..., None, :]) @ vt
+    r = u @ vt
+    # a reflection: flip the least singular direction, u diag(1, 1, -1) vt = r - 2 u_3 v_3^T
+    neg = np.linalg.det(r) < 0
+    if np.any(neg):
+        r[neg] -= 2.0 * u[neg][..., :, 2:] * vt[neg][..., 2:, :]
+    return r
 
 
 def focal(K: np.ndarray) -> np.ndarray:
