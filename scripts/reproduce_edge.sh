@@ -3,9 +3,9 @@
 # docs/RESULTS.md: render the validation and test scenes, train the edge preset (EfficientNet-Lite0
 # from its ImageNet weights, crops rendered online, the point-matching loss, allocentric
 # rotations), evaluate on the held-out test split, export fp32 + int8, run the parity suite.
-# Training, two stages on 2 CPU cores, 150 min in all (each stage stops at its --time-budget; a
+# Training, three stages on 2 CPU cores, 290 min in all (each stage stops at its --time-budget; a
 # stage stopped by a kill continues exactly with the same command plus --resume, RESUME=1
-# resumes both):
+# resumes all three):
 #   1. 125 min from ImageNet weights (480,000 crops on the machine of docs/RESULTS.md; the budget
 #      stopped it in epoch 26 of 30): the point-matching loss under the nearest rotation of the
 #      output, plus the training-only coordinate head (--coord-weight 1.0: each cell of the
@@ -16,6 +16,10 @@
 #      decay reached 0.9975, an average of about the last 400): validation 37.2% after its first
 #      epoch, 43.4% after its sixth; without the average the same stage read 41.8% at best, and
 #      its epochs jumped by up to 3 points.
+#   3. 140 min from stage 2's best weights (the model shipped on Dec 16; --init, fresh optimizer),
+#      on new scenes (--seed 2), at lr 1.5e-4 x 0.9 per epoch, again with --ema 0.999 ramped up
+#      from the restart: validation 39.3% after its first epoch (stage 2 ended at 43.4%), 52.6%
+#      at best (epoch 29); the budget stopped it in epoch 31 of 34.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -29,11 +33,14 @@ $P train --data data/synth --preset edge --online 19200 --epochs 30 --steps-per-
 $P train --data data/synth --preset edge --online 19200 --epochs 7 --steps-per-epoch 600 \
   --lr 8e-5 --lr-decay 0.8 --patience 0 --workers 1 --threads 2 --val-limit 600 \
   --init runs/edge/best.pt --seed 1 --ema 0.999 --time-budget 25 --out runs/edge2 ${RESUME:+--resume}
-$P eval --checkpoint runs/edge2/best.pt --data data/synth --split test --out runs/edge2/eval
+$P train --data data/synth --preset edge --online 19200 --epochs 34 --steps-per-epoch 600 \
+  --lr 1.5e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 \
+  --init runs/edge2/best.pt --seed 2 --ema 0.999 --time-budget 140 --out runs/edge3 ${RESUME:+--resume}
+$P eval --checkpoint runs/edge3/best.pt --data data/synth --split test --out runs/edge3/eval
 mkdir -p poselectr/assets
-cp runs/edge2/best.pt poselectr/assets/edge.pt
+cp runs/edge3/best.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
   --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}"
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test --limit 800 \
-  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge2/parity
+  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge3/parity
