@@ -13,6 +13,7 @@ implement `_frames()`; `Frame` carries optional ground-truth poses and the camer
 from __future__ import annotations
 
 import logging
+import math
 import os
 import queue
 import re
@@ -294,8 +295,10 @@ class CaptureSource(FrameSource):
         reconnects: int = 0,
         open_hint: str = "",
     ) -> None:
-        if read_timeout <= 0 or open_timeout <= 0:
-            raise SourceError("read and open timeouts must be positive")
+        # a queue wait of inf overflows and one of nan never returns: stall detection needs a number
+        if not (math.isfinite(read_timeout) and read_timeout > 0 and math.isfinite(open_timeout) and open_timeout > 0):
+            raise SourceError(f"read and open timeouts must be finite seconds > 0, got {read_timeout} and "
+                              f"{open_timeout} (to wait longer, give a large number)")
         if reconnects < 0:
             raise SourceError(f"reconnects must be >= 0, got {reconnects}")
         self.name = name

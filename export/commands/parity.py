@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
+
+from runtime.arg_types import non_negative_int
 
 HELP = "compare PyTorch, ONNX fp32 and int8 poses on held-out crops; non-zero exit if a gate fails"
 
@@ -35,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "int8 gates "
                         f"default to 1 point and 1 mm, fp32 ones to {FP32_KERNEL_DRIFT_MM} mm)")
     p.add_argument("--out", type=Path, default=Path("parity"), help="writes OUT.json and OUT.md")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the ONNX backends (host parity) (openvino: pip install openvino)")
 
@@ -51,7 +54,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     from runtime.errors import PoselectrError
     from runtime.session import open_session
 
-    torch.set_num_threads(threads)
+    torch.set_num_threads(threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
     objects = objects_from_checkpoint(ckpt)
     backends = {"pytorch": torch_predictor(model)}
@@ -138,6 +141,9 @@ def run(args: argparse.Namespace) -> int:
     from runtime.output_paths import check_output_file
 
     # the reports are written after minutes of inference (emulated aarch64: many): check now
+    if not args.out.name or args.out.name in (".", "..") or args.out.is_dir():
+        raise PoselectrError(f"--out {args.out} is a folder; it takes a file prefix (writes OUT.json and "
+                             f"OUT.md), such as {args.out / 'parity'}")
     check_output_file(args.out.with_suffix(".json"), "--out")
     check_output_file(args.out.with_suffix(".md"), "--out")
     if args.target != "host":

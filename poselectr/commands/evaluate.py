@@ -8,7 +8,10 @@ with BOP's target selection and detections when given.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
+
+from runtime.arg_types import non_negative_int
 
 HELP = "evaluate a checkpoint or an exported ONNX model on a BOP split: ADD(-S) per object, errors, AUC"
 
@@ -23,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json/.md/.png")
     p.add_argument("--k", type=float, default=0.1, help="threshold as a fraction of the diameter")
     p.add_argument("--bop-csv", type=Path, help="also write BOP results CSV here")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the .onnx files (openvino: pip install openvino)")
 
@@ -71,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         check_output_folder(args.out, "--out")
     if args.bop_csv:
         check_output_file(args.bop_csv, "--bop-csv", (".csv",))
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
     common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,
                   detections=args.detections)
     if args.model is not None:

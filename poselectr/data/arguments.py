@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from runtime.arg_types import non_negative_int, positive_int
+
 
 def add_data_arguments(p: argparse.ArgumentParser, default_split: str = "test") -> None:
     p.add_argument("--data", required=True, type=Path, help="BOP dataset root (models/, splits)")
     p.add_argument("--split", default=default_split, help="split folder to evaluate on")
-    p.add_argument("--limit", type=int, default=0, help="use at most N crops (0: all)")
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--limit", type=non_negative_int, default=0, help="use at most N crops (0: all)")
+    p.add_argument("--batch-size", type=positive_int, default=64)
     p.add_argument("--targets", default=None, metavar="FILE",
                    help="BOP targets file selecting the instances (e.g. test_targets_bop19.json; a "
                         "relative name is looked up in --data too); default: every instance >= 10%% visible")

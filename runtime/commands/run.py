@@ -1,7 +1,8 @@
 """`poselectr run`: estimate poses on a camera, video, image folder or stream with an exported model.
 
-Only the standard library is imported at module level, so that `poselectr --help` stays fast;
-`viz` (rerun, overlays) is imported only for --rerun/--show/--save-video.
+Only the standard library (and runtime.arg_types, which imports nothing else) is imported at module
+level, so that `poselectr --help` stays fast; `viz` (rerun, overlays) is imported only for
+--rerun/--show/--save-video.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from runtime.arg_types import positive_seconds
 
 HELP = "run an exported .onnx model on a camera, video, image folder or stream"
 
@@ -72,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--show", action="store_true", help="show frames with poses drawn (needs a GUI OpenCV)")
     parser.add_argument("--save-video", metavar="FILE", help="write frames with poses drawn (.mp4 or .avi)")
     parser.add_argument(
-        "--read-timeout", type=float, default=5.0, metavar="S",
+        "--read-timeout", type=positive_seconds, default=5.0, metavar="S",
         help="seconds without a frame before a camera/stream counts as stalled",
     )
     parser.add_argument(

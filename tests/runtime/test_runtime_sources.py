@@ -136,6 +136,13 @@ def unblock():
     event.set()  # let abandoned reader threads finish
 
 
+@pytest.mark.parametrize("timeout", [0.0, float("inf"), float("nan")])
+def test_timeouts_must_be_finite_and_positive(timeout):
+    # inf overflows queue.get and nan makes it wait forever: either would disable stall detection
+    with pytest.raises(SourceError, match="timeouts must be finite seconds > 0"):
+        CaptureSource(lambda: None, "camera 9", live=True, read_timeout=timeout)
+
+
 def test_stalling_camera_never_hangs(unblock):
     caps = []
 

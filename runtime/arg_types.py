@@ -1,0 +1,46 @@
+"""argparse value types that reject bad numbers when the command line is parsed.
+
+A negative `--limit` or a zero `--batch-size` would otherwise reach numpy or `range()` minutes
+into a run and fail there with a traceback; as a `type=` the bad value is a one-line usage error
+that names the flag. Torch-free, so the runtime's command line uses them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    """A count >= 1 (batch sizes, frames)."""
+    value = _integer(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """A count >= 0, where 0 means "all" or "automatic" (limits, threads)."""
+    value = _integer(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0 (0: all), got {text!r}")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """A finite duration > 0 [s]; `inf` or `nan` would make a queue wait fail or never end."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(
+            f"expected a finite number of seconds > 0, got {text!r} (to wait longer, give a large number)")
+    return value
