@@ -81,14 +81,21 @@ def metadata_props(path: str | Path) -> dict[str, str]:
     except ModuleNotFoundError:
         import onnxruntime as ort
 
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        try:
+            sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime's errors share no public base class
+            raise _not_onnx(path, e) from None
         return dict(sess.get_modelmeta().custom_metadata_map)
     try:
         proto = onnx.load(str(path), load_external_data=False)
     except Exception as e:  # onnx raises DecodeError and friends with no common base
-        raise PoselectrError(f"{path} is not an ONNX model ({type(e).__name__}); give a .onnx "
-                             "file written by `poselectr export`") from None
+        raise _not_onnx(path, e) from None
     return {p.key: p.value for p in proto.metadata_props}
+
+
+def _not_onnx(path: Path, e: Exception) -> PoselectrError:
+    return PoselectrError(f"{path} is not an ONNX model ({type(e).__name__}); give a .onnx "
+                          "file written by `poselectr export`")
 
 
 def read_metadata(path: str | Path) -> ModelMetadata:

@@ -74,6 +74,17 @@ def test_not_onnx_and_truncated(tmp_path, model_factory, table):
         PoseSession(cut)
 
 
+def test_metadata_of_a_file_that_is_not_onnx_on_a_base_install(tmp_path, monkeypatch):
+    # model-info and bench read the metadata alone; without onnx installed onnxruntime reads it
+    from runtime.model_file import metadata_props
+
+    monkeypatch.setitem(__import__("sys").modules, "onnx", None)
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\x89PNG this is not a model" * 20)
+    with pytest.raises(PoselectrError, match="junk.onnx is not an ONNX model"):
+        metadata_props(junk)
+
+
 def test_without_our_metadata(model_factory, table):
     path = model_factory(table, with_metadata=False, extra_props={"author": "someone"})
     with pytest.raises(MetadataError, match="no 'poselectr' metadata.*found: author"):
