@@ -43,6 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inference engine for the ONNX backends (host parity) (openvino: pip install openvino)")
 
 
+def file_labels(paths: list[Path]) -> list[str]:
+    """A report label per model file: its name, or its path where two files share a name (the
+    same export written to one folder per calibration method), so no backend hides another."""
+    names = [Path(p).name for p in paths]
+    return [str(p) if names.count(n) > 1 else n for p, n in zip(paths, names)]
+
+
 def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: str, limit: int,
            gates, threads: int = 2, batch_size: int = 64, targets=None, detections=None,
            backend: str = "onnxruntime") -> dict:
@@ -59,7 +66,8 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     objects = objects_from_checkpoint(ckpt)
     backends = {"pytorch": torch_predictor(model)}
     tag = "" if backend == "onnxruntime" else f"{backend}_"
-    for name, path in [(f"{tag}onnx_fp32", onnx)] + [(f"{tag}onnx_int8:{p.name}", p) for p in int8]:
+    int8_named = [(f"{tag}onnx_int8:{label}", p) for label, p in zip(file_labels(int8), int8)]
+    for name, path in [(f"{tag}onnx_fp32", onnx), *int8_named]:
         sess = open_session(path, backend, threads=threads)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
@@ -106,20 +114,20 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
     host = platform.machine()
     report: dict = {"target": target, "machines": {"host": host}, "onnxruntime": {"host": onnxruntime.__version__},
                     "models": {}, "passed": True, "n": len(crops), "emulated_seconds": {}}
-    for path, sess in sessions.items():
+    for label, (path, sess) in zip(file_labels(list(sessions)), sessions.items()):
         fp32 = sess.metadata.precision == "fp32"
         batches = list(crops.batches(batch_size, limit=TARGET_FP32_CROPS if fp32 else 0))
         images = np.concatenate([b["image"] for b in batches])
         obj_index = np.concatenate([b["obj_index"] for b in batches])
         outputs, facts = emulated_outputs(path, images, obj_index, target)
         report["machines"]["target"], report["onnxruntime"]["target"] = facts["machine"], facts["onnxruntime"]
-        report["emulated_seconds"][path.name] = facts["seconds"]
-        backends = {f"{host}:{path.name}": sess.infer, f"{target}:{path.name}": ReplayPredictor(images, outputs)}
+        report["emulated_seconds"][label] = facts["seconds"]
+        backends = {f"{host}:{label}": sess.infer, f"{target}:{label}": ReplayPredictor(images, outputs)}
         # float kernels must agree to float precision; int8 ones are held to the shipping gates
         model_gates = replace(gates, max_add_drop=None, max_drift_mm=FP32_KERNEL_DRIFT_MM) if fp32 else gates
         r = run_parity(backends, lambda b=batches: iter(b), meta.translation, list(meta.objects), crops.points,
                        model_gates, meta.rotation)
-        report["models"][path.name] = r
+        report["models"][label] = r
         report["passed"] &= r["passed"]
     return report
 

@@ -1,6 +1,8 @@
 """The parity suite's arithmetic: drift against the reference backend and the gates that fail a
 model, on predictors with known errors (no ONNX needed)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,15 @@ def test_flips_count_both_ways_and_bound_the_change():
     np.testing.assert_allclose(f["change_ci95"], [-25 - half, -25 + half])
     same = flips(ref, ref, objects)
     assert (same["lost"], same["gained"], same["change_ci95"]) == (0, 0, [0.0, 0.0])
+
+
+def test_int8_files_with_one_name_get_a_row_each():
+    """One export per calibration method writes `edge.int8.onnx` in each folder: the report must
+    keep a row per file (a dict keyed by file name kept only the last one)."""
+    from export.commands.parity import file_labels
+
+    paths = [Path("runs/minmax/edge.int8.onnx"), Path("runs/entropy/edge.int8.onnx"), Path("x/other.onnx")]
+    labels = file_labels(paths)
+    assert len(set(labels)) == 3
+    assert labels == ["runs/minmax/edge.int8.onnx", "runs/entropy/edge.int8.onnx", "other.onnx"]
+    assert file_labels([Path("a/edge.int8.onnx")]) == ["edge.int8.onnx"]
