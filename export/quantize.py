@@ -95,7 +95,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                   exclude: Sequence[str] | None = None, percentile: float = 99.999, *,
                   per_channel: bool = True, activation_type: str = "QUInt8",
                   op_types: Sequence[str] | None = None,
-                  extra_options: dict | None = None) -> QuantizeResult:
+                  extra_options: dict | None = None, reduce_range: bool = False) -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
     Args:
@@ -111,6 +111,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         op_types: op types to quantize; None means `OP_TYPES_TO_QUANTIZE`.
         extra_options: onnxruntime `quantize_static` extra options over the defaults
             (asymmetric activations, symmetric weights), e.g. per-tensor `TensorQuantOverrides`.
+        reduce_range: 7-bit weights ([-64, 64]). x86-64 CPUs without VNNI (AVX2 only) multiply
+            u8 x s8 pairs into int16 sums that saturate with full-range weights; 7 bits cannot
+            saturate there, at the cost of one bit of weight precision.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -148,7 +151,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                         op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE),
                         per_channel=per_channel, activation_type=getattr(QuantType, activation_type),
                         weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
-                        calibrate_method=calib, extra_options=extra,
+                        calibrate_method=calib, extra_options=extra, reduce_range=reduce_range,
                         calibration_cache_path=cache)
         proto = onnx.load(str(q))
     set_metadata(proto, _with_precision(meta, "int8"))

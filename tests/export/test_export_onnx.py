@@ -220,3 +220,26 @@ def test_a_model_with_fine_features_exports_and_matches_torch(tmp_path):
         plain = model(x, idx).numpy()
     assert np.abs(out - ref).max() < 1e-4
     assert np.abs(out - plain).max() > 1e-3  # the exported graph carries the branch (10x the match tolerance)
+
+
+def _int8_weight_extremes(path) -> tuple[int, int]:
+    """(min, max) over the int8 weight initializers of a QDQ model."""
+    from onnx import numpy_helper
+
+    proto = onnx.load(str(path))
+    vals = [numpy_helper.to_array(t) for t in proto.graph.initializer if t.data_type == onnx.TensorProto.INT8]
+    vals = [v for v in vals if v.size > 1]  # zero points are scalars or all-zero vectors
+    return min(int(v.min()) for v in vals), max(int(v.max()) for v in vals)
+
+
+def test_reduce_range_keeps_weights_in_seven_bits(exported, tmp_path):
+    """--reduce-range: weights in [-64, 64], which x86 AVX2's u8 x s8 int16 pair sums cannot
+    saturate; the default uses the full [-127, 127]."""
+    _, _, path, _ = exported
+    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    full = quantize_int8(path, tmp_path / "full.onnx", imgs, np.zeros(8, np.int64))
+    reduced = quantize_int8(path, tmp_path / "rr.onnx", imgs, np.zeros(8, np.int64), reduce_range=True)
+    lo, hi = _int8_weight_extremes(full.path)
+    assert hi > 63 or lo < -64
+    lo, hi = _int8_weight_extremes(reduced.path)
+    assert -64 <= lo and hi <= 64  # ORT's symmetric 7-bit range
