@@ -84,3 +84,27 @@ def test_export_of_a_bad_checkpoint_is_one_line(tmp_path, capsys, reference_run)
         assert rc == 2 and len(err) == 1 and err[0].startswith("error: "), (path, err)
         assert message in err[0] and str(path) in err[0]
     assert not (tmp_path / "m.onnx").exists()
+
+
+def test_export_reduce_range_reaches_the_int8_file(reference_run, small_bop, tmp_path):
+    """`export --int8 --reduce-range`: the written file has 7-bit weights and its report says so
+    (the flag must reach the quantizer, not only the parser)."""
+    import onnx
+    from onnx import numpy_helper
+
+    from poselectr.cli import main
+
+    ref, _ = reference_run
+    extremes = {}
+    for flags in ([], ["--reduce-range"]):
+        out = tmp_path / ("rr" if flags else "full") / "edge.onnx"
+        out.parent.mkdir()
+        assert main(["export", "--checkpoint", str(ref / "best.pt"), "--out", str(out), "--int8",
+                     "--calib", str(small_bop), "--calib-samples", "4", *flags]) == 0
+        proto = onnx.load(str(out.with_name("edge.int8.onnx")))
+        w = [numpy_helper.to_array(t) for t in proto.graph.initializer
+             if t.data_type == onnx.TensorProto.INT8 and numpy_helper.to_array(t).size > 1]
+        extremes[bool(flags)] = max(int(abs(v.astype(int)).max()) for v in w)
+        report = json.loads(out.with_name("edge.export.json").read_text())
+        assert report["int8"]["reduce_range"] is bool(flags)
+    assert extremes[False] > 64 and extremes[True] <= 64, extremes
