@@ -86,12 +86,13 @@ def _quantized_source(producer: dict, tensor: str, hops: int = 3) -> str | None:
 def quantize_with_accuracy_control(
     fp32_path: Path, out_path: Path, images: np.ndarray, obj_index: np.ndarray,
     evaluate: Evaluator, max_drop: float, method: str = "minmax", step: int = 2,
-    max_trials: int = 12, reduce_range: bool = False,
+    max_trials: int = 12, reduce_range: bool = False, weights: str = "portable",
 ) -> AccuracyAwareResult:
     """See module doc. `max_drop` in accuracy points (percent)."""
     fp32_acc = evaluate(fp32_path)
     exclude = list(default_float_nodes(fp32_path))
-    res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude, reduce_range=reduce_range)
+    res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
+                        reduce_range=reduce_range, weights=weights)
     acc = evaluate(out_path)
     trials = [{"excluded": len(exclude), "accuracy": acc}]
     fell_back: list[str] = []
@@ -105,7 +106,8 @@ def quantize_with_accuracy_control(
         batch, ranking = ranking[:step], ranking[step:]
         fell_back += batch
         exclude += batch
-        res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude, reduce_range=reduce_range)
+        res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
+                            reduce_range=reduce_range, weights=weights)
         acc = evaluate(out_path)
         trials.append({"excluded": len(exclude), "accuracy": acc, "fell_back": batch})
     return AccuracyAwareResult(res, fp32_acc, acc, fell_back, trials)

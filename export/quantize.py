@@ -14,12 +14,23 @@ and reshaped back into a grid, gives outputs 0.72 (relative) away from ONNX Runt
 same int8 file, and all of OpenVINO's extra drift came from it (mean |output - fp32| 0.067 vs ORT's
 0.015 with it quantized; 0.015 for both with it float; found by comparing every dequantized
 activation of the two runtimes). ONNX Runtime's own drift does not change.
-Activations uint8 with int8 weights (u8s8) is the combination that ran fastest on this CPU
-(s8s8 and the QOperator format both ran slower or drifted more when the format was chosen).
+Activations are uint8. Weights (`weights=`):
+- "portable" (default): uint8 weights for the convolutions and matrix products ONNX Runtime runs
+  as a GEMM, int8 for the depthwise convs. On x86-64 CPUs without VNNI (AVX2 only) ONNX Runtime's
+  u8 x s8 GEMM adds pairs of products into int16 (vpmaddubsw), which saturates with full-range
+  weights: the Dec 17 edge file lost 5.4 points and drifted 9.8 mm there. Its u8 x u8 GEMM
+  widens to 16 bits first and cannot saturate; its depthwise kernel sums in int32 either way, and
+  is 10-70x slower with uint8 weights, so those keep int8. On the stage 4 edge model, over 1,199
+  validation crops on an AVX2 host: 3.3 mm and -0.3 points, at 1.1x the time of all-int8 weights.
+- "s8": int8 weights everywhere (u8s8), the fastest on VNNI x86-64 and on ARM, where the same file
+  drifted 3.2 mm; use it only for those targets, and run `parity` on the target CPU.
+`reduce_range` (7-bit weights) is ORT's own answer to the saturation, but it cost the same model
+6.2 mm (-1.2 points): one bit less on every weight is worse than the wider sum.
 """
 
 from __future__ import annotations
 
+import logging
 import re
 import tempfile
 from collections.abc import Sequence
@@ -34,6 +45,7 @@ from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
 from runtime.model_file import read_metadata, set_metadata, write_model
 
 METHODS = ("minmax", "percentile", "entropy")
+WEIGHT_SCHEMES = ("portable", "s8")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # What the quantizer is told to quantize: the MAC-carrying ops, and Relu, which it folds into the
 # preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it
@@ -83,6 +95,30 @@ def quantizable_nodes(model_path: str | Path) -> list[str]:
     return [n.name for n in proto.graph.node if n.op_type in QUANTIZED_OPS]
 
 
+def _is_depthwise(node: onnx.NodeProto) -> bool:
+    group = next((a.i for a in node.attribute if a.name == "group"), 1)
+    return node.op_type == "Conv" and group > 1
+
+
+def gemm_weight_overrides(model_path: str | Path) -> dict[str, list[dict]]:
+    """`TensorQuantOverrides` giving uint8 per-channel weights to every Conv (not depthwise),
+    Gemm and MatMul whose weight is an initializer: the "portable" scheme (module doc)."""
+    from onnxruntime.quantization import QuantType
+
+    proto = onnx.load(str(model_path))
+    inits = {i.name for i in proto.graph.initializer}
+    overrides: dict[str, list[dict]] = {}
+    for n in proto.graph.node:
+        if n.op_type not in QUANTIZED_OPS or len(n.input) < 2 or n.input[1] not in inits or _is_depthwise(n):
+            continue
+        if n.op_type == "Conv":
+            axis = 0  # (out, in, kh, kw)
+        else:  # Gemm B is (in, out) unless transB; MatMul B is (in, out)
+            axis = 0 if next((a.i for a in n.attribute if a.name == "transB"), 0) else 1
+        overrides[n.input[1]] = [{"axis": axis, "quant_type": QuantType.QUInt8}]
+    return overrides
+
+
 def default_float_nodes(model_path: str | Path) -> list[str]:
     """Nodes kept float by default: the pose head's output layer and the distilling convs (see
     module doc)."""
@@ -95,7 +131,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                   exclude: Sequence[str] | None = None, percentile: float = 99.999, *,
                   per_channel: bool = True, activation_type: str = "QUInt8",
                   op_types: Sequence[str] | None = None,
-                  extra_options: dict | None = None, reduce_range: bool = False) -> QuantizeResult:
+                  extra_options: dict | None = None, reduce_range: bool = False,
+                  weights: str = "portable") -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
     Args:
@@ -114,6 +151,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         reduce_range: 7-bit weights ([-64, 64]). x86-64 CPUs without VNNI (AVX2 only) multiply
             u8 x s8 pairs into int16 sums that saturate with full-range weights; 7 bits cannot
             saturate there, at the cost of one bit of weight precision.
+        weights: "portable" (uint8 GEMM weights, int8 depthwise: exact on every CPU) or "s8"
+            (int8 everywhere: fastest on VNNI and ARM, saturates on AVX2-only x86-64).
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -136,6 +175,12 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
     if method == "percentile":
         extra["CalibPercentile"] = percentile
     extra.update(extra_options or {})
+    if weights not in WEIGHT_SCHEMES:
+        raise PoselectrError(f"unknown int8 weight scheme {weights!r}; use {' or '.join(WEIGHT_SCHEMES)}")
+    if weights == "portable":
+        # user overrides win, tensor by tensor
+        extra["TensorQuantOverrides"] = {**gemm_weight_overrides(fp32_path),
+                                         **extra.get("TensorQuantOverrides", {})}
     if activation_type not in ("QUInt8", "QInt8"):
         raise PoselectrError(f"activation_type must be QUInt8 or QInt8, got {activation_type!r}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -146,18 +191,95 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         if method == "entropy":
             cache = Path(tmp) / "ranges.json"
             _entropy_ranges(pre, Path(tmp), images, obj_index, cache)
-        quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
-                        quant_format=QuantFormat.QDQ,
-                        op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE),
-                        per_channel=per_channel, activation_type=getattr(QuantType, activation_type),
-                        weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
-                        calibrate_method=calib, extra_options=extra, reduce_range=reduce_range,
-                        calibration_cache_path=cache)
+        with _ClippedBiasWarningsDropped(weights == "portable"):
+            quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
+                            quant_format=QuantFormat.QDQ,
+                            op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE),
+                            per_channel=per_channel, activation_type=getattr(QuantType, activation_type),
+                            weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
+                            calibrate_method=calib, extra_options=extra, reduce_range=reduce_range,
+                            calibration_cache_path=cache)
         proto = onnx.load(str(q))
+    if weights == "portable":
+        fit_uint8_weight_biases(proto, onnx.load(str(fp32_path)))
     set_metadata(proto, _with_precision(meta, "int8"))
     write_model(proto, out_path)
     quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")
     return QuantizeResult(Path(out_path), method, exclude, quantized)
+
+
+class _ClippedBiasWarningsDropped:
+    """Drops ONNX Runtime's "bias exceeds the range of a int32" warnings while active: with
+    uint8 weights `fit_uint8_weight_biases` refits exactly those biases afterwards."""
+
+    def __init__(self, active: bool) -> None:
+        self.active = active
+
+    def filter(self, record) -> bool:
+        return "exceeds the range of a int32" not in record.getMessage()
+
+    def __enter__(self):
+        if self.active:
+            logging.getLogger().addFilter(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        logging.getLogger().removeFilter(self)
+
+
+def fit_uint8_weight_biases(proto: onnx.ModelProto, fp32: onnx.ModelProto) -> int:
+    """Widen the weight scale of uint8-weight channels whose int32 bias would clip; in place.
+
+    A channel with near-zero weights gets a tiny weight scale, and bias scale = input scale x
+    weight scale, so its bias can overflow int32 and clip (the stage 4 edge model had a bias of
+    -5.9 read back as -0.76). ONNX Runtime widens such weight scales for int8 weights but skips
+    uint8 ones; this does the same for them: the smallest weight scale whose bias fits, with the
+    channel's weights requantized to it. Returns the number of channels changed.
+    """
+    from onnx import numpy_helper
+
+    float_inits = {t.name: t for t in fp32.graph.initializer}
+    inits = {t.name: t for t in proto.graph.initializer}
+    dq_of = {n.output[0]: n for n in proto.graph.node if n.op_type == "DequantizeLinear"}
+    limit = float(np.iinfo(np.int32).max)
+    changed = 0
+    for node in proto.graph.node:
+        if node.op_type not in ("Conv", "Gemm") or len(node.input) < 3:
+            continue
+        wdq, bdq = dq_of.get(node.input[1]), dq_of.get(node.input[2])
+        if wdq is None or bdq is None or inits.get(wdq.input[0]) is None or inits.get(bdq.input[0]) is None:
+            continue
+        wq_t = inits[wdq.input[0]]
+        if wq_t.data_type != onnx.TensorProto.UINT8 or len(wdq.input) < 3:
+            continue
+        w_name, b_name = wq_t.name.removesuffix("_quantized"), bdq.input[0].removesuffix("_quantized")
+        if w_name not in float_inits or b_name not in float_inits:
+            continue
+        bias = numpy_helper.to_array(float_inits[b_name]).astype(np.float64)
+        b_scale = numpy_helper.to_array(inits[bdq.input[1]]).astype(np.float64)
+        w_scale = numpy_helper.to_array(inits[wdq.input[1]]).astype(np.float64)
+        if w_scale.shape != bias.shape:  # per-tensor weights: one scale for every channel
+            continue
+        in_scale = b_scale / np.where(w_scale > 0, w_scale, 1.0)
+        need = np.abs(bias) * 1.0001 / (limit * np.where(in_scale > 0, in_scale, 1.0))
+        bad = (need > w_scale) & (in_scale > 0)
+        if not bad.any():
+            continue
+        axis = next((a.i for a in wdq.attribute if a.name == "axis"), 1)
+        w = np.moveaxis(numpy_helper.to_array(float_inits[w_name]).astype(np.float64), axis, 0)
+        wq = np.moveaxis(numpy_helper.to_array(wq_t), axis, 0).copy()
+        zp = numpy_helper.to_array(inits[wdq.input[2]]).astype(np.int64)
+        w_scale[bad] = need[bad]
+        for c in np.flatnonzero(bad):
+            wq[c] = np.clip(np.round(w[c] / w_scale[c]) + zp[c], 0, 255)
+        b_scale = in_scale * w_scale
+        bq = np.round(bias / b_scale).astype(np.int32)
+        for name, arr, dtype in ((wq_t.name, np.moveaxis(wq, 0, axis), np.uint8),
+                                 (wdq.input[1], w_scale, np.float32), (bdq.input[1], b_scale, np.float32),
+                                 (bdq.input[0], bq, np.int32)):
+            inits[name].CopyFrom(numpy_helper.from_array(np.ascontiguousarray(arr, dtype=dtype), name))
+        changed += int(bad.sum())
+    return changed
 
 
 def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.ndarray,

@@ -22,6 +22,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib-split", default="train", help="split of a BOP --calib dataset")
     p.add_argument("--calib-samples", type=int, default=256, help="calibration crops (0: all)")
     p.add_argument("--calib-method", default="minmax", choices=["minmax", "percentile", "entropy"])
+    p.add_argument("--int8-weights", default="portable", choices=["portable", "s8"],
+                   help="portable (default): uint8 GEMM weights, exact on every CPU; s8: int8 "
+                        "weights everywhere, fastest on VNNI x86-64 and ARM but saturating on "
+                        "AVX2-only x86-64 (-5 points there)")
     p.add_argument("--reduce-range", action="store_true",
                    help="7-bit int8 weights: no int16 saturation on x86-64 CPUs without VNNI (AVX2)")
     p.add_argument("--max-add-drop", type=float, default=None,
@@ -163,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
                         if by_drift else onnx_evaluator(val, args.val_split, args.val_samples))
             budget = args.max_drift_mm if by_drift else args.max_add_drop
             aa = quantize_with_accuracy_control(args.out, out8, images, idx, evaluate, budget,
-                                                args.calib_method, reduce_range=args.reduce_range)
+                                                args.calib_method, reduce_range=args.reduce_range,
+                                                weights=args.int8_weights)
             res = aa.result
             report["accuracy_aware"] = {"budget": "drift_mm" if by_drift else "add_points",
                                         "fp32_score": aa.fp32_accuracy,
@@ -178,13 +183,15 @@ def run(args: argparse.Namespace) -> int:
         else:
             from export.quantize import quantize_int8
 
-            res = quantize_int8(args.out, out8, images, idx, args.calib_method, reduce_range=args.reduce_range)
+            res = quantize_int8(args.out, out8, images, idx, args.calib_method, reduce_range=args.reduce_range,
+                                weights=args.int8_weights)
         report["int8"] = {"path": str(out8), "bytes": out8.stat().st_size, "method": res.method,
                           "calibration_samples": len(images), "calibration_hash": digest,
-                          "reduce_range": args.reduce_range,
+                          "reduce_range": args.reduce_range, "weights": args.int8_weights,
                           "kept_float": res.excluded_nodes, "dequantize_nodes": res.quantized_nodes}
         print(f"int8: {out8} ({report['int8']['bytes'] / 1e6:.2f} MB, {res.method}, "
-              f"{len(images)} calibration crops, {len(res.excluded_nodes)} nodes kept float)")
+              f"{len(images)} calibration crops, {args.int8_weights} weights, "
+              f"{len(res.excluded_nodes)} nodes kept float)")
     report["seconds"] = time.perf_counter() - t0
     rep = args.out.with_name(args.out.name.removesuffix(".onnx") + ".export.json")
     text = json.dumps(report, indent=1, default=str)

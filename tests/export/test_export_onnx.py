@@ -237,9 +237,40 @@ def test_reduce_range_keeps_weights_in_seven_bits(exported, tmp_path):
     saturate; the default uses the full [-127, 127]."""
     _, _, path, _ = exported
     imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
-    full = quantize_int8(path, tmp_path / "full.onnx", imgs, np.zeros(8, np.int64))
-    reduced = quantize_int8(path, tmp_path / "rr.onnx", imgs, np.zeros(8, np.int64), reduce_range=True)
+    full = quantize_int8(path, tmp_path / "full.onnx", imgs, np.zeros(8, np.int64), weights="s8")
+    reduced = quantize_int8(path, tmp_path / "rr.onnx", imgs, np.zeros(8, np.int64), reduce_range=True,
+                            weights="s8")
     lo, hi = _int8_weight_extremes(full.path)
     assert hi > 63 or lo < -64
     lo, hi = _int8_weight_extremes(reduced.path)
     assert -64 <= lo and hi <= 64  # ORT's symmetric 7-bit range
+
+
+def test_portable_weights_are_uint8_for_gemm_layers_and_int8_for_depthwise(exported, tmp_path):
+    """The default scheme: uint8 weights where ONNX Runtime runs a GEMM (no int16 saturation on
+    AVX2), int8 on depthwise convs (its depthwise kernel sums in int32, and runs 10-70x slower on
+    uint8 weights); "s8" keeps int8 everywhere."""
+    from onnx import numpy_helper
+
+    _, _, path, _ = exported
+    imgs = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    fp32 = onnx.load(str(path))
+    groups = {n.input[1]: next((a.i for a in n.attribute if a.name == "group"), 1)
+              for n in fp32.graph.node if n.op_type == "Conv"}
+    for scheme in ("portable", "s8"):
+        proto = onnx.load(str(quantize_int8(path, tmp_path / f"{scheme}.onnx", imgs, np.zeros(8, np.int64),
+                                            weights=scheme).path))
+        types = {t.name.removesuffix("_quantized"): t.data_type for t in proto.graph.initializer
+                 if t.name.endswith("_quantized")}
+        depthwise = {w for w, g in groups.items() if g > 1 and w in types}
+        gemm = {w for w, g in groups.items() if g == 1 and w in types}
+        assert depthwise and gemm
+        assert {types[w] for w in depthwise} == {onnx.TensorProto.INT8}
+        want = onnx.TensorProto.UINT8 if scheme == "portable" else onnx.TensorProto.INT8
+        assert {types[w] for w in gemm} == {want}, scheme
+        if scheme == "portable":  # symmetric: zero point 128, the full 8 bits used
+            w = next(iter(gemm))
+            q = numpy_helper.to_array(next(t for t in proto.graph.initializer if t.name == w + "_quantized"))
+            assert q.min() < 32 and q.max() > 223
+    with pytest.raises(PoselectrError, match="portable or s8"):
+        quantize_int8(path, tmp_path / "x.onnx", imgs, np.zeros(8, np.int64), weights="u4")
