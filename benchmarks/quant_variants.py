@@ -44,19 +44,23 @@ def graph_nodes(fp32: Path) -> dict[str, list[str]]:
         # activation x activation products: Q K^T and attention x V
         "attention_act": [n.name for n in mm if "/stages." in n.name
                           and not ({n.input[0], n.input[1]} & inits)],
+        "depthwise_weights": [n.input[1] for n in g.node if n.op_type == "Conv" and n.input[1] in inits
+                              and next((a.i for a in n.attribute if a.name == "group"), 1) > 1],
     }
 
 
 def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
                      op_types: tuple[str, ...] | list[str] | None = None,
                      exclude: list[str] | None = None, per_channel: bool = True,
-                     extra: dict | None = None, activation: str = "QUInt8") -> Path:
-    """export/quantize.py's recipe (QDQ, MinMax, u8 activations, s8 per-channel weights, its
-    default float nodes) with the given options changed: `quantize_int8` with those options."""
+                     extra: dict | None = None, activation: str = "QUInt8", weights: str = "portable",
+                     reduce_range: bool = False) -> Path:
+    """export/quantize.py's recipe (QDQ, MinMax, u8 activations, portable per-channel weights,
+    its default float nodes) with the given options changed: `quantize_int8` with those options."""
     from export.quantize import quantize_int8
 
     quantize_int8(fp32, out, images, obj_index, exclude=exclude, per_channel=per_channel,
-                  activation_type=activation, op_types=op_types, extra_options=extra)
+                  activation_type=activation, op_types=op_types, extra_options=extra, weights=weights,
+                  reduce_range=reduce_range)
     return out
 
 
@@ -94,6 +98,13 @@ def variants(fp32: Path) -> dict[str, dict]:
         "attn-float": {"doc": "attention's activation x activation MatMuls float",
                        "kwargs": {"exclude": shipped_float + g["attention_act"]}},
         "per-tensor": {"doc": "per-tensor weights everywhere", "kwargs": {"per_channel": False}},
+        "s8-weights": {"doc": "int8 weights everywhere (--int8-weights s8; saturates on AVX2-only "
+                              "x86-64)", "kwargs": {"weights": "s8"}},
+        "s8-reduce-range": {"doc": "int8 weights in 7 bits (--int8-weights s8 --reduce-range)",
+                            "kwargs": {"weights": "s8", "reduce_range": True}},
+        "uint8-all": {"doc": "uint8 weights on the depthwise convs too",
+                      "kwargs": {"extra": {"TensorQuantOverrides": {
+                          w: [{"axis": 0, "quant_type": QuantType.QUInt8}] for w in g["depthwise_weights"]}}}},
         "more-ops": {"doc": "Add/MaxPool/Concat/shape ops quantized too (fewer float islands, "
                             "more QDQ fusion)", "kwargs": {"op_types": ops + MORE_OPS}},
     }
