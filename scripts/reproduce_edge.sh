@@ -3,9 +3,9 @@
 # docs/RESULTS.md: render the validation and test scenes, train the edge preset (EfficientNet-Lite0
 # from its ImageNet weights, crops rendered online, the point-matching loss, allocentric
 # rotations), evaluate on the held-out test split, export fp32 + int8, run the parity suite.
-# Training, three stages on 2 CPU cores, 290 min in all (each stage stops at its --time-budget; a
+# Training, four stages on 2 CPU cores, 408 min in all (each stage stops at its --time-budget; a
 # stage stopped by a kill continues exactly with the same command plus --resume, RESUME=1
-# resumes all three):
+# resumes all four):
 #   1. 125 min from ImageNet weights (480,000 crops on the machine of docs/RESULTS.md; the budget
 #      stopped it in epoch 26 of 30): the point-matching loss under the nearest rotation of the
 #      output, plus the training-only coordinate head (--coord-weight 1.0: each cell of the
@@ -19,7 +19,14 @@
 #   3. 140 min from stage 2's best weights (the model shipped on Dec 16; --init, fresh optimizer),
 #      on new scenes (--seed 2), at lr 1.5e-4 x 0.9 per epoch, again with --ema 0.999 ramped up
 #      from the restart: validation 39.3% after its first epoch (stage 2 ended at 43.4%), 52.6%
-#      at best (epoch 29); the budget stopped it in epoch 31 of 34.
+#      at best (epoch 29); the budget stopped it in epoch 31 of 34 (the model shipped on Dec 17).
+#   4. 118 min from stage 3's best weights (--init, fresh optimizer), on new scenes (--seed 3),
+#      stage 3's schedule and average, plus the stride-8 features (--fine-features: Lite0's
+#      16x16 map, space to depth, a zero-initialised 1x1 projection into the token grid, so the
+#      stage starts as exactly stage 3's model): validation 44.7% after its first epoch, 55.8% at
+#      best (epoch 25); the budget stopped it in epoch 26 of 34.
+# int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
+# with or without VNNI and on ARM; minmax over 256 validation crops.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -36,11 +43,14 @@ $P train --data data/synth --preset edge --online 19200 --epochs 7 --steps-per-e
 $P train --data data/synth --preset edge --online 19200 --epochs 34 --steps-per-epoch 600 \
   --lr 1.5e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 \
   --init runs/edge2/best.pt --seed 2 --ema 0.999 --time-budget 140 --out runs/edge3 ${RESUME:+--resume}
-$P eval --checkpoint runs/edge3/best.pt --data data/synth --split test --out runs/edge3/eval
+$P train --data data/synth --preset edge --online 19200 --epochs 34 --steps-per-epoch 600 \
+  --lr 1.5e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 --fine-features \
+  --init runs/edge3/best.pt --seed 3 --ema 0.999 --time-budget 118 --out runs/edge4 ${RESUME:+--resume}
+$P eval --checkpoint runs/edge4/best.pt --data data/synth --split test --out runs/edge4/eval
 mkdir -p poselectr/assets
-cp runs/edge3/best.pt poselectr/assets/edge.pt
+cp runs/edge4/best.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
   --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}"
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test --limit 800 \
-  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge3/parity
+  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge4/parity

@@ -2,8 +2,10 @@
 
 The emulated interpreter comes from scripts/aarch64_env.sh (built once, cached; .ci/run installs
 qemu-user-static). On the same crops fp32 must agree with the host to within 0.01 mm / 0.01 deg:
-the same graph in float arithmetic. int8 kernels differ between x86-64 (VNNI) and ARM, so its
-drift is measured and printed, and held to the 1 mm mean / 1 point gate users would ship with.
+the same graph in float arithmetic. int8 kernels differ between x86-64 and ARM, so its drift is
+measured and printed, and held to the 1 mm mean / 1 point gate users would ship with. (With int8
+GEMM weights, x86-64 CPUs without VNNI saturate and the gap read 9 mm; the shipped files have the
+portable uint8 GEMM weights that every CPU multiplies exactly.)
 (End to end, OpenCV's warpAffine also differs by one grey level in a few pixels per crop, which
 moved fp32 poses by up to 0.11 mm; fp32 end to end is not run here, at ~15 s a crop emulated.)
 """
@@ -40,6 +42,19 @@ def scenes(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("arm_scenes")
     generate(root, builtin_objects(), SynthConfig(splits=(SplitSpec("test", 6, 3),), images_per_scene=6,
                                                   seed=4242), workers=1, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def parity_scenes(tmp_path_factory) -> Path:
+    """70 held-out images, 210 crops: enough for `parity --target`'s default 200, where one crop
+    that flips moves the accuracy by 0.5 points (at 18 crops by 5.6, past the 1-point gate)."""
+    from poselectr.synth.generate import SplitSpec, SynthConfig, generate
+    from poselectr.synth.objects import builtin_objects
+
+    root = tmp_path_factory.mktemp("arm_parity_scenes")
+    generate(root, builtin_objects(), SynthConfig(splits=(SplitSpec("test", 70, 3),), images_per_scene=70,
+                                                  seed=4343), workers=1, progress=False)
     return root
 
 
@@ -116,13 +131,18 @@ def test_fp32_kernels_on_aarch64_equal_the_hosts(arm_python, scenes, models):
     assert max(rotation_error_deg(a, c) for a, c in zip(R0, R1)) < 0.01
 
 
-def test_parity_target_aarch64_scores_the_int8_file_against_the_host(arm_python, scenes, models, tmp_path):
+def test_parity_target_aarch64_scores_the_int8_file_against_the_host(arm_python, parity_scenes, models,
+                                                                     tmp_path):
+    """The command as users run it (200 crops). The shipped file read 0.47 mm and -0.4 points on
+    an AVX2 host; the Dec 17 file, with int8 GEMM weights, 8.96 mm there."""
+    from export.commands.parity import TARGET_DEFAULT_CROPS
+
     out = tmp_path / "arm_parity"
     rc = main(["parity", "--target", "aarch64", "--int8", str(models["int8"]),
-               "--data", str(scenes), "--split", "test", "--out", str(out)])
+               "--data", str(parity_scenes), "--split", "test", "--out", str(out)])
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["machines"]["target"] == "aarch64" and report["onnxruntime"]["target"] == "1.27.0"
-    assert report["n"] == 18  # every crop: fewer than the default subset
+    assert report["n"] == TARGET_DEFAULT_CROPS
     int8 = report["models"]["edge.int8.onnx"]["backends"]["aarch64:edge.int8.onnx"]
     drift = int8["drift"]["all"]["add_mm_mean"]
     print(f"aarch64 int8 vs host int8: mean ADD drift {drift:.3f} mm, accuracy change "
