@@ -116,6 +116,10 @@ def check_arguments(args: argparse.Namespace) -> None:
                              "--max-drift-mm (pose drift against fp32)")
     if budgets and not args.int8:
         raise PoselectrError(f"{budgets[0]} is a budget for the int8 file: add --int8 (and --calib)")
+    int8_only = [f for f, given in (("--int8-weights", args.int8_weights != "portable"),
+                                    ("--reduce-range", args.reduce_range)) if given]
+    if int8_only and not args.int8:
+        raise PoselectrError(f"{int8_only[0]} sets how the int8 file is quantized: add --int8 (and --calib)")
     if args.val_samples < 1:
         raise PoselectrError(f"--val-samples takes a count >= 1, got {args.val_samples}")
 
