@@ -1,4 +1,4 @@
-"""int8 static quantization with ONNX Runtime: QDQ, per-channel int8 weights, uint8 activations.
+"""int8 static quantization with ONNX Runtime: QDQ, per-channel 8-bit weights, uint8 activations.
 
 Only Conv, MatMul and Gemm are quantized (with Relu/Clip folded into its conv, and Pad): they
 carry nearly all the MACs, and everything else (sparsemax, LayerNorm, softmax, the Legendre propagation's
@@ -21,9 +21,12 @@ Activations are uint8. Weights (`weights=`):
   weights: the Dec 17 edge file lost 5.4 points and drifted 9.8 mm there. Its u8 x u8 GEMM
   widens to 16 bits first and cannot saturate; its depthwise kernel sums in int32 either way, and
   is 10-70x slower with uint8 weights, so those keep int8. On the stage 4 edge model, over 1,199
-  validation crops on an AVX2 host: 3.3 mm and -0.3 points, at 1.1x the time of all-int8 weights.
-- "s8": int8 weights everywhere (u8s8), the fastest on VNNI x86-64 and on ARM, where the same file
-  drifted 3.2 mm; use it only for those targets, and run `parity` on the target CPU.
+  validation crops on an AVX2 host: 3.3 mm and -0.3 points, at the time of all-int8 weights
+  (benchmarks.quant_variants, docs/bench/int8_weights_dec18.md).
+- "s8": int8 weights everywhere (u8s8), the files shipped before Dec 18. Exact on VNNI x86-64
+  (its int32 dot product cannot saturate; the Dec 17 file drifted 3.2 mm there) and on ARM, and
+  maybe faster than portable there (not measured: the AVX2 host had no VNNI to compare on); use
+  it only for those targets, and run `parity` on the target CPU.
 `reduce_range` (7-bit weights) is ORT's own answer to the saturation, but it cost the same model
 6.2 mm (-1.2 points): one bit less on every weight is worse than the wider sum.
 """
@@ -143,8 +146,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         method: "minmax", "percentile" or "entropy".
         exclude: node names kept float; None means `default_float_nodes`.
         percentile: the kept percentile of `method="percentile"`.
-        per_channel: int8 weights per output channel (default) or per tensor.
-        activation_type: "QUInt8" (default: the fastest here with int8 weights) or "QInt8".
+        per_channel: 8-bit weights per output channel (default) or per tensor.
+        activation_type: "QUInt8" (default: the fastest here) or "QInt8".
         op_types: op types to quantize; None means `OP_TYPES_TO_QUANTIZE`.
         extra_options: onnxruntime `quantize_static` extra options over the defaults
             (asymmetric activations, symmetric weights), e.g. per-tensor `TensorQuantOverrides`.

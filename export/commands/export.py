@@ -24,8 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib-method", default="minmax", choices=["minmax", "percentile", "entropy"])
     p.add_argument("--int8-weights", default="portable", choices=["portable", "s8"],
                    help="portable (default): uint8 GEMM weights, exact on every CPU; s8: int8 "
-                        "weights everywhere, fastest on VNNI x86-64 and ARM but saturating on "
-                        "AVX2-only x86-64 (-5 points there)")
+                        "weights everywhere, for VNNI x86-64 or ARM targets only: it saturates "
+                        "on AVX2-only x86-64 (-5 points there)")
     p.add_argument("--reduce-range", action="store_true",
                    help="7-bit int8 weights: no int16 saturation on x86-64 CPUs without VNNI (AVX2)")
     p.add_argument("--max-add-drop", type=float, default=None,
