@@ -155,7 +155,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             u8 x s8 pairs into int16 sums that saturate with full-range weights; 7 bits cannot
             saturate there, at the cost of one bit of weight precision.
         weights: "portable" (uint8 GEMM weights, int8 depthwise: exact on every CPU) or "s8"
-            (int8 everywhere: fastest on VNNI and ARM, saturates on AVX2-only x86-64).
+            (int8 everywhere: for VNNI x86-64 and ARM only; saturates on AVX2-only x86-64).
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -203,8 +203,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                             calibrate_method=calib, extra_options=extra, reduce_range=reduce_range,
                             calibration_cache_path=cache)
         proto = onnx.load(str(q))
-    if weights == "portable":
-        fit_uint8_weight_biases(proto, onnx.load(str(fp32_path)))
+        if weights == "portable":  # against the graph that was quantized: its names
+            fit_uint8_weight_biases(proto, onnx.load(str(pre)))
     set_metadata(proto, _with_precision(meta, "int8"))
     write_model(proto, out_path)
     quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")
