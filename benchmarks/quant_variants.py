@@ -33,6 +33,8 @@ def graph_nodes(fp32: Path) -> dict[str, list[str]]:
     """Node-name groups of the exported fp32 graph the variants include or exclude."""
     import onnx
 
+    from export.quantize import is_depthwise
+
     g = onnx.load(str(fp32)).graph
     inits = {i.name for i in g.initializer}
     mm = [n for n in g.node if n.op_type == "MatMul"]
@@ -44,8 +46,7 @@ def graph_nodes(fp32: Path) -> dict[str, list[str]]:
         # activation x activation products: Q K^T and attention x V
         "attention_act": [n.name for n in mm if "/stages." in n.name
                           and not ({n.input[0], n.input[1]} & inits)],
-        "depthwise_weights": [n.input[1] for n in g.node if n.op_type == "Conv" and n.input[1] in inits
-                              and next((a.i for a in n.attribute if a.name == "group"), 1) > 1],
+        "depthwise_weights": [n.input[1] for n in g.node if is_depthwise(n) and n.input[1] in inits],
     }
 
 

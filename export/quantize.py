@@ -98,7 +98,8 @@ def quantizable_nodes(model_path: str | Path) -> list[str]:
     return [n.name for n in proto.graph.node if n.op_type in QUANTIZED_OPS]
 
 
-def _is_depthwise(node: onnx.NodeProto) -> bool:
+def is_depthwise(node: onnx.NodeProto) -> bool:
+    """A grouped Conv (Lite0's depthwise convs): ORT runs it with its own int32 kernel, not a GEMM."""
     group = next((a.i for a in node.attribute if a.name == "group"), 1)
     return node.op_type == "Conv" and group > 1
 
@@ -112,7 +113,7 @@ def gemm_weight_overrides(model_path: str | Path) -> dict[str, list[dict]]:
     inits = {i.name for i in proto.graph.initializer}
     overrides: dict[str, list[dict]] = {}
     for n in proto.graph.node:
-        if n.op_type not in QUANTIZED_OPS or len(n.input) < 2 or n.input[1] not in inits or _is_depthwise(n):
+        if n.op_type not in QUANTIZED_OPS or len(n.input) < 2 or n.input[1] not in inits or is_depthwise(n):
             continue
         if n.op_type == "Conv":
             axis = 0  # (out, in, kh, kw)

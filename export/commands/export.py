@@ -27,7 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "weights everywhere, for VNNI x86-64 or ARM targets only: it saturates "
                         "on AVX2-only x86-64 (-5 points there)")
     p.add_argument("--reduce-range", action="store_true",
-                   help="7-bit int8 weights: no int16 saturation on x86-64 CPUs without VNNI (AVX2)")
+                   help="7-bit weights: ONNX Runtime's own remedy for int16 saturation on AVX2-only "
+                        "x86-64; the portable default needs none (7-bit doubled the edge model's drift)")
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "
                         "on --val-data is within P points")
