@@ -47,6 +47,7 @@ def graph_nodes(fp32: Path) -> dict[str, list[str]]:
         "attention_act": [n.name for n in mm if "/stages." in n.name
                           and not ({n.input[0], n.input[1]} & inits)],
         "depthwise_weights": [n.input[1] for n in g.node if is_depthwise(n) and n.input[1] in inits],
+        "depthwise": [n.name for n in g.node if is_depthwise(n)],
     }
 
 
@@ -106,6 +107,9 @@ def variants(fp32: Path) -> dict[str, dict]:
         "uint8-all": {"doc": "uint8 weights on the depthwise convs too",
                       "kwargs": {"extra": {"TensorQuantOverrides": {
                           w: [{"axis": 0, "quant_type": QuantType.QUInt8}] for w in g["depthwise_weights"]}}}},
+        "depthwise-float": {"doc": "the depthwise convs left float (the first layers an "
+                                   "accuracy-aware export by drift gives back)",
+                            "kwargs": {"exclude": shipped_float + g["depthwise"]}},
         "more-ops": {"doc": "Add/MaxPool/Concat/shape ops quantized too (fewer float islands, "
                             "more QDQ fusion)", "kwargs": {"op_types": ops + MORE_OPS}},
     }
