@@ -1,0 +1,131 @@
+"""Would several crops of one detection give a better pose than one crop? Test-time augmentation
+and a second pass, measured on validation crops.
+
+Depth is read off the object's apparent size in the crop. If part of that error belongs to the
+crop (where the box happens to cut, at which sub-cell phase the object sits) rather than to the
+object, then poses from several boxes of one detection, averaged, are better than any one of
+them; and a second pass, cropped around where the first pass put the object, sees the object as
+training saw it most often. This runs a checkpoint over the crops of a split once per box
+variant (the nominal box scaled and shifted by a fixed pattern) and scores each variant alone and
+their combinations:
+
+- "mean": translations averaged in (x/z, y/z, log z), rotations by the chordal mean (the nearest
+  rotation to the sum of the matrices);
+- "recentre": a second pass whose box is centred on the first pass's projected centre (same side).
+
+    python -m benchmarks.test_time_crops --checkpoint poselectr/assets/edge.pt --data data/synth \\
+        [--split train] [--limit 0]
+
+Held-out crops only: the default split is the validation scenes of an online-trained model
+(`train`), never `test`, since the variant set is a choice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+
+import numpy as np
+
+# (scale of the box side, x shift, y shift as fractions of the side): the nominal box first
+VARIANTS: tuple[tuple[float, float, float], ...] = (
+    (1.0, 0.0, 0.0), (0.9, 0.0, 0.0), (1.1, 0.0, 0.0),
+    (1.0, 0.06, 0.06), (1.0, -0.06, -0.06), (1.0, 0.06, -0.06), (1.0, -0.06, 0.06),
+)
+
+
+def chordal_mean(Rs: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations -> (3, 3) the rotation nearest (Frobenius) to their sum."""
+    U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def mean_translation(ts: np.ndarray) -> np.ndarray:
+    """(n, 3) translations [m] -> (3,) their mean in (x/z, y/z, log z): the mean ray and the
+    geometric mean depth, so a far outlier weighs no more than a near one."""
+    z = np.exp(np.log(ts[:, 2]).mean())
+    ray = (ts[:, :2] / ts[:, 2:3]).mean(axis=0)
+    return np.array([ray[0] * z, ray[1] * z, z])
+
+
+def run_with_boxes(es, predictor, box_fn) -> list:
+    """Records of `predictor` on `es` with every crop box passed through box_fn(i, box)."""
+    ds = es.dataset
+    nominal = ds.crop_box
+    ds.crop_box = lambda i, rng=None: box_fn(i, nominal(i, rng))
+    try:
+        return es.predict(predictor)
+    finally:
+        ds.crop_box = nominal
+
+
+def combine(runs: list[list]) -> list:
+    """Per-crop mean pose over several runs of the same crops."""
+    out = []
+    for recs in zip(*runs, strict=True):
+        out.append(replace(recs[0], R_est=chordal_mean(np.stack([r.R_est for r in recs])),
+                           t_est=mean_translation(np.stack([r.t_est for r in recs]))))
+    return out
+
+
+def project(t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(3,) point [m] -> (2,) pixel (u, v)."""
+    return np.array([K[0, 0] * t[0] / t[2] + K[0, 2], K[1, 1] * t[1] / t[2] + K[1, 2]])
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from benchmarks._split_records import add_split_args
+    from poselectr.checkpoint import model_from_checkpoint
+    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_split_args(p, limit=0)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    model, cfg, ck = model_from_checkpoint(a.checkpoint)
+    es = evaluation_set(a.data, a.split, objects_from_checkpoint(ck), cfg.model.input_size,
+                        cfg.model.translation, cfg.model.rotation, limit=a.limit, seed=0)
+    predictor = torch_predictor(model)
+
+    runs = []
+    for s, dx, dy in VARIANTS:
+        def box_fn(i, box, s=s, dx=dx, dy=dy):
+            b = np.array(box, dtype=np.float64)
+            b[:2] += np.array([dx, dy]) * b[2]
+            b[2] *= s
+            return b
+        runs.append(run_with_boxes(es, predictor, box_fn))
+
+    first = runs[0]
+
+    def recentre(i, box):
+        b = np.array(box, dtype=np.float64)
+        b[:2] = project(first[i].t_est, es.dataset.instances[i].K)
+        return b
+    second = run_with_boxes(es, predictor, recentre)
+
+    rows = [(f"box x{s:g}, shift ({dx:+g}, {dy:+g})", r) for (s, dx, dy), r in zip(VARIANTS, runs, strict=True)]
+    rows += [
+        ("mean of the 3 scales", combine(runs[:3])),
+        ("mean of the 4 shifts + nominal", combine([runs[0], *runs[3:]])),
+        (f"mean of all {len(runs)}", combine(runs)),
+        ("recentre (2nd pass)", second),
+        ("mean of 1st and 2nd pass", combine([first, second])),
+    ]
+    print(f"{a.checkpoint} on {a.data}/{a.split}: {len(first)} crops, ADD(-S) 0.1d [%], "
+          "median |z error| [mm]\n")
+    print("| crops | mean ADD(-S) | true rotation | median abs z error [mm] |")
+    print("|---|---:|---:|---:|")
+    for name, recs in rows:
+        dz = np.median([abs(r.t_est[2] - r.t_gt[2]) for r in recs]) * 1000
+        tr = es.score([replace(r, R_est=r.R_gt) for r in recs])["mean"]["add_or_adds"]
+        print(f"| {name} | {es.score(recs)['mean']['add_or_adds']:.1f} | {tr:.1f} | {dz:.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
