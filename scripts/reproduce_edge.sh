@@ -27,6 +27,10 @@
 #      best (epoch 25); the budget stopped it in epoch 26 of 34.
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
 # with or without VNNI and on ARM; minmax over 256 validation crops.
+# Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
+# the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%
+# interval of about +-1.5 points, wider than the 1-point gate; on the whole split it is
+# about +-0.9. (Decided on Dec 19 from that interval, before the next model was scored.)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -52,5 +56,5 @@ cp runs/edge4/best.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
   --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}"
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
-  --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test --limit 800 \
+  --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test \
   --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge4/parity

@@ -18,6 +18,10 @@
 #   5. from stage 4's best weights, 16 more epochs on new scenes (--seed 4) at lr 1e-4 x 0.88 with
 #      the training-only coordinate head (--coord-weight 1.0), decimated meshes, ~90 min.
 # LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
+# Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
+# the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%
+# interval of about +-1.5 points, wider than the 1-point gate; on the whole split it is
+# about +-0.9. (Decided on Dec 19 from that interval, before the next model was scored.)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 P=.venv/bin/poselectr
@@ -58,5 +62,5 @@ $P export --checkpoint poselectr/assets/lmo.pt --out poselectr/assets/lmo.onnx -
 $P eval --model poselectr/assets/lmo.int8.onnx --data data/lmo --split test \
   --targets test_targets_bop19.json --out runs/lmo5/eval_int8
 $P parity --checkpoint poselectr/assets/lmo.pt --onnx poselectr/assets/lmo.onnx \
-  --int8 poselectr/assets/lmo.int8.onnx --data data/lmo --split test --limit 800 \
+  --int8 poselectr/assets/lmo.int8.onnx --data data/lmo --split test \
   --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/lmo5/parity
