@@ -28,6 +28,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from runtime.geometry import project_points, project_to_so3
+
 # (scale of the box side, x shift, y shift as fractions of the side): the nominal box first
 VARIANTS: tuple[tuple[float, float, float], ...] = (
     (1.0, 0.0, 0.0), (0.9, 0.0, 0.0), (1.1, 0.0, 0.0),
@@ -37,9 +39,7 @@ VARIANTS: tuple[tuple[float, float, float], ...] = (
 
 def chordal_mean(Rs: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotations -> (3, 3) the rotation nearest (Frobenius) to their sum."""
-    U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    return project_to_so3(Rs.sum(axis=0))
 
 
 def mean_translation(ts: np.ndarray) -> np.ndarray:
@@ -68,11 +68,6 @@ def combine(runs: list[list]) -> list:
         out.append(replace(recs[0], R_est=chordal_mean(np.stack([r.R_est for r in recs])),
                            t_est=mean_translation(np.stack([r.t_est for r in recs]))))
     return out
-
-
-def project(t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(3,) point [m] -> (2,) pixel (u, v)."""
-    return np.array([K[0, 0] * t[0] / t[2] + K[0, 2], K[1, 1] * t[1] / t[2] + K[1, 2]])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def recentre(i, box):
         b = np.array(box, dtype=np.float64)
-        b[:2] = project(first[i].t_est, es.dataset.instances[i].K)
+        b[:2] = project_points(np.zeros((1, 3)), np.eye(3), first[i].t_est, es.dataset.instances[i].K)[0]
         return b
     second = run_with_boxes(es, predictor, recentre)
 
