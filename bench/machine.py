@@ -143,6 +143,11 @@ def int8_peaks(machine: dict, probe: dict, cores: int) -> dict:
                                "ports (p0+p5: Xeon Scalable with 2 FMA units; 1-FMA SKUs have 64)")
     elif "avx_vnni" in flags:
         per_cycle, isa = 64, "AVX-VNNI: VPDPBUSD ymm = 32 MACs, 2 ports"
+    elif "avx512bw" in flags:
+        # the same two-step sum as AVX2's, on 64-byte registers (Skylake/Cascade Lake-SP class)
+        per_cycle, isa = 64, ("AVX-512BW, no VNNI: VPMADDUBSW + VPMADDWD zmm = 64 MACs per 2 "
+                              "multiply-port slots, 2 ports (p0+p5: Xeon Scalable with 2 FMA units; "
+                              "1-FMA SKUs have 32); u8s8 can saturate in the int16 step")
     elif "avx2" in flags:
         per_cycle, isa = 32, ("AVX2, no VNNI: VPMADDUBSW + VPMADDWD = 32 MACs per 2 multiply-port "
                               "slots, 2 ports; u8s8 can saturate in the int16 step")

@@ -269,3 +269,18 @@ def test_accuracy_is_scored_per_backend_through_the_dataset_hook(tiny_checkpoint
         assert a["change_vs_torch"] == pytest.approx(0.0)
     for r in rep["backends"]:
         assert r["accuracy_add_s_0.1d"] == pytest.approx(50.0)
+
+
+@pytest.mark.parametrize(("flags", "macs_per_cycle"), [
+    (["avx2", "avx512f", "avx512bw", "avx512_vnni"], 128),
+    (["avx2", "avx_vnni"], 64),
+    (["avx2", "avx512f", "avx512bw"], 64),  # Skylake-SP: the int16 two-step on zmm, twice AVX2's
+    (["avx2"], 32),
+])
+def test_int8_peak_follows_the_widest_int8_instruction(flags, macs_per_cycle):
+    from bench.machine import int8_peaks
+
+    machine = {"cpu": {"flags": flags, "cpuinfo_mhz": 2000.0}}
+    peak = int8_peaks(machine, {}, cores=2)["vnni"]
+    assert peak["macs_per_cycle_per_core"] == macs_per_cycle
+    assert peak["gops"] == pytest.approx(2 * macs_per_cycle * 2 * 2.0)
