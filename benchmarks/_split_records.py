@@ -14,8 +14,8 @@ def add_split_args(p: argparse.ArgumentParser, limit: int) -> None:
     p.add_argument("--threads", type=int, default=2)
 
 
-def split_records(a: argparse.Namespace):
-    """(evaluation set, its PoseRecords) of `a.checkpoint` on `a.data`/`a.split`."""
+def split_set(a: argparse.Namespace):
+    """(evaluation set of `a.data`/`a.split`, the predictor of `a.checkpoint`)."""
     import torch
 
     from poselectr.checkpoint import model_from_checkpoint
@@ -25,4 +25,10 @@ def split_records(a: argparse.Namespace):
     model, cfg, ck = model_from_checkpoint(a.checkpoint)
     es = evaluation_set(a.data, a.split, objects_from_checkpoint(ck), cfg.model.input_size,
                         cfg.model.translation, cfg.model.rotation, limit=a.limit, seed=0)
-    return es, es.predict(torch_predictor(model))
+    return es, torch_predictor(model)
+
+
+def split_records(a: argparse.Namespace):
+    """(evaluation set, its PoseRecords) of `a.checkpoint` on `a.data`/`a.split`."""
+    es, predictor = split_set(a)
+    return es, es.predict(predictor)

@@ -71,20 +71,12 @@ def combine(runs: list[list]) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import torch
-
-    from benchmarks._split_records import add_split_args
-    from poselectr.checkpoint import model_from_checkpoint
-    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
+    from benchmarks._split_records import add_split_args, split_set
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_split_args(p, limit=0)
     a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    model, cfg, ck = model_from_checkpoint(a.checkpoint)
-    es = evaluation_set(a.data, a.split, objects_from_checkpoint(ck), cfg.model.input_size,
-                        cfg.model.translation, cfg.model.rotation, limit=a.limit, seed=0)
-    predictor = torch_predictor(model)
+    es, predictor = split_set(a)
 
     runs = []
     for s, dx, dy in VARIANTS:
