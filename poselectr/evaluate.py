@@ -82,19 +82,24 @@ class EvaluationSet:
 
 def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], input_size: int,
                    translation: str, rotation: str, *, limit: int = 0, seed: int = 0,
-                   targets: str | Path | None = None, detections: str | Path | None = None,
-                   n_points: int = 1000) -> EvaluationSet:
+                   exclude_selection: int = 0, targets: str | Path | None = None,
+                   detections: str | Path | None = None, n_points: int = 1000) -> EvaluationSet:
     """The crops of a split of the BOP root `data` for a model of `objects`.
 
     Crops are cut around the visible ground-truth box (instances >= 10% visible), or around
     `detections` (a BOP detection file; instances it misses count as failures); with `targets`
     (a BOP targets file) exactly its instances are used, however little of them is visible, as
     BOP scores them. `limit` keeps a fixed random subset (`seed`), whose misses are not counted.
+    `exclude_selection` first drops the crops `poselectr train --val-limit exclude_selection`
+    validated on when this split was its validation split (an online run's: the whole `train`
+    split), so a checkpoint chosen by its best epoch on them is scored on crops that did not
+    choose it.
 
     Raises:
-        PoselectrError: none of the model's objects is in the dataset.
+        PoselectrError: none of the model's objects is in the dataset; `exclude_selection` leaves
+            no crop.
     """
-    from poselectr.data.dataset import PoseCropDataset
+    from poselectr.data.dataset import PoseCropDataset, fixed_subset
 
     objects = tuple(objects)
     ids = [o.obj_id for o in objects]
@@ -106,10 +111,16 @@ def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], 
         raise PoselectrError(f"none of the model's objects {ids} is in {data}/models/models_info.json "
                              f"(ids {ds.reader.obj_ids}); evaluate on the dataset it was trained for")
     misses: dict[int, int] = {}
-    if limit and limit < len(ds):
-        keep = np.sort(np.random.default_rng(seed).choice(len(ds), size=limit, replace=False))
-        ds.instances = [ds.instances[i] for i in keep]
-        ds.det_boxes = [ds.det_boxes[i] for i in keep]
+    if exclude_selection:
+        if exclude_selection >= len(ds):
+            raise PoselectrError(
+                f"--exclude-selection {exclude_selection} leaves no crop of the {len(ds)} in {data}/{split}: "
+                f"give the --val-limit of the training run, on the split it validated on")
+        ds.keep_only(np.setdiff1d(np.arange(len(ds)), fixed_subset(len(ds), exclude_selection)))
+    subset = bool(exclude_selection) or 0 < limit < len(ds)
+    if 0 < limit < len(ds):
+        ds.keep_only(fixed_subset(len(ds), limit, seed))
+    if subset:
         ds.unmatched = []  # a subset's misses cannot be told apart: only whole splits count them
     for inst in getattr(ds, "unmatched", []):
         misses[inst.obj_id] = misses.get(inst.obj_id, 0) + 1

@@ -24,6 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     which.add_argument("--model", type=Path, help="exported ONNX model (.onnx, fp32 or int8), run by the runtime")
     add_data_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json/.md/.png")
+    p.add_argument("--exclude-selection", type=non_negative_int, default=0, metavar="N",
+                   help="leave out the N crops that `poselectr train --val-limit N` validated on "
+                        "(an online run validates on the `train` split), so a best.pt is judged "
+                        "on crops that did not choose its epoch")
     p.add_argument("--k", type=float, default=0.1, help="threshold as a fraction of the diameter")
     p.add_argument("--bop-csv", type=Path, help="also write BOP results CSV here")
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
@@ -32,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0,
-                        batch_size: int = 64, k: float = 0.1, targets=None, detections=None):
+                        batch_size: int = 64, k: float = 0.1, targets=None, detections=None,
+                        exclude_selection: int = 0):
     """(summary, records, objects, title) of a checkpoint on a split (fp32 PyTorch)."""
     from poselectr.checkpoint import model_from_checkpoint
     from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
@@ -41,14 +46,14 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
     objects = objects_from_checkpoint(ckpt)
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
-                           targets=targets, detections=detections)
+                           targets=targets, detections=detections, exclude_selection=exclude_selection)
     summary, records = crops.evaluate(torch_predictor(model), batch_size, k)
     return summary, records, objects, f"{cfg.preset}/{cfg.variant}"
 
 
 def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size: int = 64,
                   k: float = 0.1, targets=None, detections=None, threads: int = 2,
-                  backend: str = "onnxruntime"):
+                  backend: str = "onnxruntime", exclude_selection: int = 0):
     """(summary, records, objects, title) of an exported ONNX file, run by the runtime's session
     on `backend` (onnxruntime or openvino)."""
     from poselectr.evaluate import evaluation_set
@@ -57,7 +62,8 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
     sess = open_session(path, backend, threads=threads)
     meta = sess.metadata
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
-                           limit=limit, targets=targets, detections=detections)
+                           limit=limit, targets=targets, detections=detections,
+                           exclude_selection=exclude_selection)
     summary, records = crops.evaluate(sess.infer, batch_size, k)
     return summary, records, meta.objects, f"{Path(path).name} ({backend})"
 
@@ -76,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(args.bop_csv, "--bop-csv", (".csv",))
     torch.set_num_threads(args.threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
     common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,
-                  detections=args.detections)
+                  detections=args.detections, exclude_selection=args.exclude_selection)
     if args.model is not None:
         summary, records, objects, title = evaluate_onnx(args.model, args.data, args.split,
                                                          threads=args.threads, backend=args.backend, **common)

@@ -137,10 +137,8 @@ def build_config(args: argparse.Namespace, num_objects: int):
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    import numpy as np
-
     from poselectr.data.bop import BopReader
-    from poselectr.data.dataset import PoseCropDataset
+    from poselectr.data.dataset import PoseCropDataset, fixed_subset
     from poselectr.symmetry import symmetry_transforms
     from poselectr.train import train
     from runtime.errors import PoselectrError
@@ -209,9 +207,7 @@ def run(args: argparse.Namespace) -> int:
     val_set = PoseCropDataset(reader, val_root_split, input_size=m.input_size, train=False,
                               translation=m.translation, rotation=m.rotation, object_list=obj_ids, scene_ids=val_scenes)
     if args.val_limit and len(val_set) > args.val_limit:
-        keep = np.sort(np.random.default_rng(0).choice(len(val_set), args.val_limit, replace=False))
-        val_set.instances = [val_set.instances[i] for i in keep]
-        val_set.det_boxes = [val_set.det_boxes[i] for i in keep]
+        val_set.keep_only(fixed_subset(len(val_set), args.val_limit))
     objects = tuple(reader.objects[i].info() for i in obj_ids)
     source = ("rendered online" if args.online else f"{len(train_scenes)} scenes")
     print(f"training {cfg.preset}/{cfg.variant} ({m.backbone}, {cfg.train.loss.kind} loss) on "

@@ -178,6 +178,11 @@ class PoseCropDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.instances)
 
+    def keep_only(self, indices: np.ndarray) -> None:
+        """Keep items `indices` (in that order) and nothing else."""
+        self.instances = [self.instances[i] for i in indices]
+        self.det_boxes = [self.det_boxes[i] for i in indices]
+
     def set_epoch(self, epoch: int) -> None:
         """Vary the (seeded) jitter per epoch."""
         self.epoch = int(epoch)
@@ -258,6 +263,12 @@ class PoseCropDataset(torch.utils.data.Dataset):
             "gt_index": torch.tensor(inst.gt_index, dtype=torch.int64),
             "score": torch.tensor(det.score if det is not None else 1.0, dtype=torch.float32),
         }
+
+
+def fixed_subset(n: int, size: int, seed: int = 0) -> np.ndarray:
+    """(size,) sorted indices of the fixed random subset of n items: the crops `poselectr train
+    --val-limit` validates on and `poselectr eval --limit` scores (seed 0 for both)."""
+    return np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False))
 
 
 def worker_init_fn(worker_id: int) -> None:

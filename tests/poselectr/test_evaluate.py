@@ -83,3 +83,26 @@ def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
     for name in ("can", "ell"):
         assert with_dets["per_object"][name]["add_or_adds"] == summary["per_object"][name]["add_or_adds"]
     assert "had no detection" in capsys.readouterr().out
+
+
+def test_exclude_selection_scores_exactly_the_crops_the_trainer_did_not_validate_on(small_bop):
+    from poselectr.data.dataset import fixed_subset
+    from poselectr.evaluate import evaluation_set
+    from runtime.errors import PoselectrError
+
+    objs = [ObjectInfo(i, n, 0.1, False, (-0.05,) * 3, (0.1,) * 3) for i, n in ((1, "block"), (2, "can"), (3, "ell"))]
+
+    def keys(es):
+        return [(i.scene_id, i.im_id, i.gt_index) for i in es.dataset.instances]
+
+    def crops(**kw):
+        return evaluation_set(small_bop, "train", objs, 64, "site", "allocentric", **kw)
+
+    whole = keys(crops())
+    selected = {whole[i] for i in fixed_subset(len(whole), 10)}  # what `train --val-limit 10` validates on
+    rest = keys(crops(exclude_selection=10))
+    assert len(rest) == len(whole) - 10 and not selected & set(rest)
+    assert set(rest) | selected == set(whole)
+    assert len(keys(crops(exclude_selection=10, limit=5))) == 5
+    with pytest.raises(PoselectrError, match="leaves no crop"):
+        crops(exclude_selection=len(whole))
