@@ -216,7 +216,8 @@ def score(records: list[PoseRecord], objects: list[ObjectInfo], points: dict[int
         te = np.array([metrics.translation_error(r.t_est, r.t_gt) for r in rs] or [np.nan]) * 1000.0
         finite = e[np.isfinite(e)]
         per[o.name] = {
-            "obj_id": obj_id, "symmetric": o.symmetric, "n": len(e), "missed": len(missed),
+            "obj_id": obj_id, "symmetric": o.symmetric, "diameter_m": o.diameter, "n": len(e),
+            "missed": len(missed),
             "add_or_adds": 100 * metrics.accuracy(e, o.diameter, k),
             "add": 100 * metrics.accuracy(e_add, o.diameter, k),
             "add_s": 100 * metrics.accuracy(e_adds, o.diameter, k),
