@@ -69,8 +69,8 @@ def fit_depth(head, forward, train: dict, val: dict, *, epochs: int, lr: float, 
     """
     import torch
 
-    Ft, Tt, Ot = (torch.from_numpy(train[k].astype(np.float32 if k == "F" else train[k].dtype))
-                  for k in ("F", "T", "O"))
+    Ft, Ot = torch.from_numpy(train["F"].astype(np.float32)), torch.from_numpy(train["O"])
+    Tt = torch.from_numpy(train["T"])
     Fv, Ov = torch.from_numpy(val["F"].astype(np.float32)), torch.from_numpy(val["O"])
     steps = max(1, len(Ft) // batch)
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=1e-4)
@@ -117,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--widths", default="256x2,1024x2,1024x3", help="from-scratch heads, WIDTHxLAYERS")
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
+    try:
+        heads = [tuple(int(x) for x in spec.split("x")) for spec in a.widths.split(",")]
+    except ValueError:
+        p.error(f"--widths takes WIDTHxLAYERS items, comma-separated (256x2,1024x3), got {a.widths!r}")
+    if a.epochs < 1 or a.crops < 1 or any(w < 1 or n < 1 for w, n in heads):
+        p.error("--epochs, --crops and every WIDTHxLAYERS need positive numbers")
     torch.manual_seed(0)
     torch.set_num_threads(a.threads)
 
@@ -145,15 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     def scratch_forward(head, f, o):
         return head(f).gather(1, o[:, None])[:, 0]
 
-    for spec in a.widths.split(","):
-        width, layers = (int(x) for x in spec.split("x"))
+    for width, layers in heads:
         mods: list[nn.Module] = [nn.Unflatten(1, (nodes_dim // dim, dim)), nn.LayerNorm(dim), nn.Flatten(1)]
         d = nodes_dim
         for _ in range(layers):
             mods += [nn.Linear(d, width), nn.GELU()]
             d = width
         head = nn.Sequential(*mods, nn.Linear(d, n_obj))
-        fit_depth(head, scratch_forward, train, val, epochs=a.epochs, lr=1e-3, label=f"from scratch, {spec}")
+        fit_depth(head, scratch_forward, train, val, epochs=a.epochs, lr=1e-3, label=f"from scratch, {width}x{layers}")
 
     def own_forward(head, f, o):
         return torch.log(head(f.reshape(len(f), nodes_dim // dim, dim), o)[:, 11].clamp_min(1e-3))

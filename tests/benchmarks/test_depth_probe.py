@@ -36,3 +36,15 @@ def test_fit_reads_a_depth_the_features_carry_and_not_one_they_do_not():
     # spread: no better than the median guess (~13%)
     assert _fit(readable=True) < 1.0
     assert _fit(readable=False) > 8.0
+
+
+def test_bad_head_specs_are_one_line_errors(capsys):
+    import pytest
+
+    from benchmarks.depth_probe import main
+
+    for bad in (["--widths", "256x"], ["--widths", "0x2"], ["--epochs", "0"]):
+        with pytest.raises(SystemExit):
+            main(["--checkpoint", "x.pt", "--data", "d", *bad])
+        err = capsys.readouterr().err
+        assert "--widths" in err or "positive" in err
