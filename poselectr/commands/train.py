@@ -43,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "run slower in bf16 on CPU, 64 vs 76 crops/s measured)")
     p.add_argument("--backbone", choices=["resnet18", "resnet34", "resnet50", "efficientnet_lite0"],
                    help="override the preset's backbone")
+    p.add_argument("--input-size", type=int, metavar="PX",
+                   help="square crop side in pixels, a multiple of 16 (edge preset: 128); with --init "
+                        "from a model of another size, the head's first layer is resampled to the new "
+                        "node grid and every other tensor is taken as it is")
     p.add_argument("--fine-features", action="store_true",
                    help="also feed EfficientNet-Lite0's stride-8 features into the token grid (space to "
                         "depth, a zero-initialised projection: --init from a model without them starts "
@@ -109,6 +113,8 @@ def build_config(args: argparse.Namespace, num_objects: int):
         overrides["backbone"] = args.backbone
     if args.fine_features:
         overrides["fine_features"] = True
+    if args.input_size is not None:
+        overrides["input_size"] = args.input_size
     cfg = make_config(args.preset, args.variant, **overrides)
     t = cfg.train
     loss = t.loss

@@ -11,6 +11,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+# the state-dict key of the one layer that depends on the node grid (it reads the flattened nodes)
+NODE_WEIGHT_KEY = "head.mlp.0.weight"
+
 
 class PoseHead(nn.Module):
     """(B, N, D) node features + (B,) object indices -> (B, 12) pose outputs.
@@ -39,3 +42,33 @@ class PoseHead(nn.Module):
         y = self.out(self.mlp(self.norm(x).reshape(b, -1))).reshape(b, self.num_objects, 12)
         idx = obj_index.reshape(b, 1, 1).expand(b, 1, 12)
         return torch.gather(y, 1, idx).reshape(b, 12)
+
+
+def _cell_overlap(old: int, new: int) -> torch.Tensor:
+    """(new, old): the length of old cell i (unit width) under new cell j, on the same image
+    extent cut into `old` and into `new` equal cells. Each column sums to 1."""
+    edges = torch.arange(new + 1, dtype=torch.float64) * (old / new)
+    left = torch.arange(old, dtype=torch.float64)
+    lo = torch.maximum(edges[:-1, None], left[None, :])
+    hi = torch.minimum(edges[1:, None], left[None, :] + 1)
+    return (hi - lo).clamp(min=0)
+
+
+def resample_node_weights(weight: torch.Tensor, old_side: int, new_side: int) -> torch.Tensor:
+    """(H, old_side**2 * D) weights of a Linear over flattened (row-major) node features ->
+    (H, new_side**2 * D) for the same image seen as a `new_side`-wide node grid.
+
+    Each weight is spread over the image area its node covers and gathered back per new node
+    (area-weighted, so a weight stays where on the crop it was). The sum of the weights over the
+    nodes is kept exactly: a feature constant over the grid gives the same pre-activation, so a
+    head grown to a larger input (`--input-size` with `--init`) starts near the old head rather
+    than from scratch.
+    """
+    hidden, flat = weight.shape
+    dim, rest = divmod(flat, old_side * old_side)
+    if rest:
+        raise ValueError(f"weight of width {flat} is not {old_side}x{old_side} nodes x D")
+    m = _cell_overlap(old_side, new_side).to(weight.dtype)
+    grid = weight.reshape(hidden, old_side, old_side, dim)
+    out = torch.einsum("ja,kb,habd->hjkd", m, m, grid)
+    return out.reshape(hidden, new_side * new_side * dim).contiguous()

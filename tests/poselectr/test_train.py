@@ -176,9 +176,31 @@ def test_init_from_a_model_of_other_objects_keeps_all_but_the_output_layer(small
     state = model.state_dict()
     assert all(torch.equal(state[k], v) for k, v in ck["model"].items() if not k.startswith("head.out."))
     assert all(torch.equal(state[k], v) for k, v in fresh_out.items())  # identity-pose start kept
-    other = replace(cfg, model=replace(cfg.model, input_size=cfg.model.input_size * 2))
+    other = replace(cfg, model=replace(cfg.model, dim=cfg.model.dim * 2))
     with pytest.raises(PoselectrError, match="different model"):
         init_from_checkpoint(build_model(other.model), other, first / "best.pt")
+
+
+def test_init_grows_the_input_and_resamples_only_the_heads_node_layer(small_bop, tmp_path):
+    from poselectr.models.head import NODE_WEIGHT_KEY, resample_node_weights
+
+    first, grown = tmp_path / "first", tmp_path / "grown"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
+    old = load_checkpoint(first / "best.pt")
+    size = old["config_obj"].model.input_size
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(grown), "--epochs", "1",
+                 "--input-size", str(size + 32), "--init", str(first / "best.pt"), "--lr", "0"]) == 0
+    new = load_checkpoint(grown / "last.pt")
+    assert new["config_obj"].model.input_size == size + 32
+    a, b = old["config_obj"].model.grid_size(), new["config_obj"].model.grid_size()
+    assert (a, b) == (size // 32, (size + 32) // 32)
+    torch.testing.assert_close(new["model"][NODE_WEIGHT_KEY],
+                               resample_node_weights(old["model"][NODE_WEIGHT_KEY], a, b))
+    # the graph block's constants are the new grid's, every other tensor is the old model's
+    polys = [k for k in new["model"] if k.endswith(".polynomials")]
+    assert polys and all(new["model"][k].shape[-1] == b * b for k in polys)
+    assert all(torch.equal(new["model"][k], v) for k, v in old["model"].items()
+               if k != NODE_WEIGHT_KEY and k not in polys and "running" not in k and "num_batches" not in k)
 
 
 def test_torchrun_two_cpu_processes(small_bop, tmp_path):
