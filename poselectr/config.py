@@ -95,6 +95,9 @@ class ModelConfig:
             raise ConfigError("the EfficientNet-Lite0 backbone is cut at output stride 16; set 16")
         if self.backbone_stages == 3 and self.output_stride != 16:
             raise ConfigError("a 3-stage backbone (no layer4) has output stride 16; set 16")
+        if self.input_size <= 0:
+            raise ConfigError(f"input_size must be a positive number of pixels (a multiple of "
+                              f"{self.output_stride}), got {self.input_size}")
         if self.input_size % self.output_stride:
             raise ConfigError(
                 f"input_size {self.input_size} must be a multiple of output_stride "

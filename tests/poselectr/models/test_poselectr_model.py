@@ -81,6 +81,10 @@ def test_bad_inputs_are_named():
         make_config("tiny")
     with pytest.raises(ConfigError, match="no-attention"):
         make_config("edge", "nope")
+    with pytest.raises(ConfigError, match="multiple of output_stride 16"):
+        make_config("edge", input_size=150)
+    with pytest.raises(ConfigError, match="positive number of pixels"):
+        make_config("edge", input_size=-16)
 
 
 def test_coordinate_head_reads_the_backbone_grid_and_leaves_the_pose_alone():
