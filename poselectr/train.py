@@ -14,7 +14,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,11 +27,8 @@ from poselectr.ema import WeightAverage
 from poselectr.evaluate import EvaluationSet, torch_predictor
 from poselectr.losses import CoordinateLoss, point_matching_loss, pose_loss, stack_symmetries
 from poselectr.models import build_model
-from poselectr.models.coord_head import PREFIX as COORD_PREFIX
 from poselectr.models.coord_head import CoordinateHead, without_coordinate_head
-from poselectr.models.head import NODE_WEIGHT_KEY as HEAD_NODE_WEIGHT
-from poselectr.models.head import resample_node_weights
-from poselectr.models.poselectr import FINE_PREFIX
+from poselectr.warm_start import init_from_checkpoint
 from runtime.errors import PoselectrError
 
 log = logging.getLogger("poselectr.train")
@@ -378,75 +375,6 @@ def _check_ranks(model, sampler: EpochOrder, world: int, rank: int) -> None:
     if rank == 0:
         log.info("ddp: %d ranks hold identical weights; each read its own %d of %d crops per epoch",
                  world, len(order), sampler.n)
-
-
-def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
-    """Start `model` from the weights of the checkpoint at `path` (weights only: a new run's
-    optimizer and schedule start fresh).
-
-    The checkpoint's model config must equal `cfg.model`, except for the number of objects: a
-    model of other objects (the built-ins' edge model for LM-O, say) gives every tensor but the
-    per-object output layer, which keeps its fresh identity-pose initialisation. And a model
-    without `fine_features` may start one with it: the branch starts at zero, so the new model
-    computes exactly the old one's poses until it trains. And a model of another input size
-    (`--input-size`) takes every tensor: only the head's first layer depends on the node grid,
-    and it is resampled to the new grid (`_regrid_state`).
-
-    The training-only coordinate head (if attached) always starts fresh, whether or not the
-    checkpoint's run trained one.
-
-    Returns:
-        The names of the tensors left at their initialisation (for the same model: none, or the
-        coordinate head's).
-    """
-    ck = load_checkpoint(path)
-    theirs = ck["config_obj"].model
-    # a model without the fine-features branch starts one with it: the branch starts at zero
-    grown = cfg.model.fine_features and not theirs.fine_features
-    if replace(theirs, num_objects=cfg.model.num_objects, fine_features=cfg.model.fine_features,
-               input_size=cfg.model.input_size) != cfg.model \
-            or (theirs.fine_features and not cfg.model.fine_features):
-        raise PoselectrError(f"--init {path}: that checkpoint is a different model "
-                             f"({ck['config_obj'].preset}/{ck['config_obj'].variant}); pass the same "
-                             "--preset/--variant/--backbone it was trained with")
-    # the training-only coordinate head starts fresh, whether or not that run had one
-    state = without_coordinate_head(ck["model"])
-    if theirs.input_size != cfg.model.input_size:
-        state = _regrid_state(state, model, theirs.grid_size(), cfg.model.grid_size())
-        log.info("init: input %d -> %d px; the head's first layer resampled from a %dx%d to a %dx%d "
-                 "node grid", theirs.input_size, cfg.model.input_size, theirs.grid_size(),
-                 theirs.grid_size(), cfg.model.grid_size(), cfg.model.grid_size())
-    if theirs.num_objects == cfg.model.num_objects:
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if unexpected or any(not (k.startswith(COORD_PREFIX) or (grown and k.startswith(FINE_PREFIX)))
-                             for k in missing):
-            raise PoselectrError(f"--init {path}: weights do not fit this model (missing {missing[:4]}, "
-                                 f"unexpected {unexpected[:4]})")
-        return sorted(missing)
-    own = model.state_dict()
-    taken = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
-    fresh = sorted(k for k in own if k not in taken)
-    model.load_state_dict({**own, **taken})
-    log.info("init: %d of %d tensors from %s (%d objects there, %d here); left fresh: %s",
-             len(taken), len(own), path, theirs.num_objects, cfg.model.num_objects, ", ".join(fresh))
-    return fresh
-
-
-def _regrid_state(state: dict, model, old_side: int, new_side: int) -> dict:
-    """A state dict of a model on an `old_side`-wide node grid, for `model` on a `new_side` one:
-    every layer but the grid's own is size-free. The graph block's polynomials are constants of
-    the grid (the model's own are kept) and the head's first layer reads the flattened nodes
-    (resampled over the grid, `resample_node_weights`)."""
-    own = model.state_dict()
-    out = {}
-    for k, v in state.items():
-        if k.endswith(".polynomials"):
-            out[k] = own[k]
-        elif k == HEAD_NODE_WEIGHT:
-            out[k] = resample_node_weights(v, old_side, new_side)
-        else:
-            out[k] = v
-    return out
 
 
 def write_metrics(path: Path, history: list[dict]) -> None:

@@ -164,7 +164,7 @@ def test_init_from_a_model_of_other_objects_keeps_all_but_the_output_layer(small
     from dataclasses import replace
 
     from poselectr.models import build_model
-    from poselectr.train import init_from_checkpoint
+    from poselectr.warm_start import init_from_checkpoint
 
     first = tmp_path / "first"
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
