@@ -3,9 +3,9 @@
 # docs/RESULTS.md: render the validation and test scenes, train the edge preset (EfficientNet-Lite0
 # from its ImageNet weights, crops rendered online, the point-matching loss, allocentric
 # rotations), evaluate on the held-out test split, export fp32 + int8, run the parity suite.
-# Training, four stages on 2 CPU cores, 408 min in all (each stage stops at its --time-budget; a
-# stage stopped by a kill continues exactly with the same command plus --resume, RESUME=1
-# resumes all four):
+# Training, six stages on 2 CPU cores, 571 min in all (each stage stops at its --time-budget or
+# its --epochs; a stage stopped by a kill continues exactly with the same command plus --resume,
+# RESUME=1 resumes all six):
 #   1. 125 min from ImageNet weights (480,000 crops on the machine of docs/RESULTS.md; the budget
 #      stopped it in epoch 26 of 30): the point-matching loss under the nearest rotation of the
 #      output, plus the training-only coordinate head (--coord-weight 1.0: each cell of the
@@ -24,7 +24,16 @@
 #      stage 3's schedule and average, plus the stride-8 features (--fine-features: Lite0's
 #      16x16 map, space to depth, a zero-initialised 1x1 projection into the token grid, so the
 #      stage starts as exactly stage 3's model): validation 44.7% after its first epoch, 55.8% at
-#      best (epoch 25); the budget stopped it in epoch 26 of 34.
+#      best (epoch 25); the budget stopped it in epoch 26 of 34 (the model shipped on Dec 18).
+#   5. 85 min from stage 4's best weights at 160 px instead of 128 (--input-size 160: the head's
+#      first layer, which reads the node grid, is resampled area-weighted from 4x4 to 5x5 nodes,
+#      and the graph polynomials are the 5x5 grid's; everything else carries over), lr 1e-4 x 0.9,
+#      --ema 0.999, new scenes (--seed 8): validation 48.0% after its first epoch, 56.6% at best
+#      (epoch 10); the budget stopped it in epoch 12 of 12.
+#   6. 78 min from stage 5's best weights, 160 px, lr 5e-5 x 0.9, new scenes (--seed 9), all 12
+#      epochs: validation 57.1% after its first epoch, 58.7% at best (epoch 12). Stages 5 and 6
+#      were checked on a separate 6,597-crop validation root before the test split was run
+#      (docs/RESULTS.md, "A ninth stage ...": runs edge8 and edge9 there).
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
 # with or without VNNI and on ARM; minmax over 256 validation crops.
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
@@ -50,11 +59,17 @@ $P train --data data/synth --preset edge --online 19200 --epochs 34 --steps-per-
 $P train --data data/synth --preset edge --online 19200 --epochs 34 --steps-per-epoch 600 \
   --lr 1.5e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 --fine-features \
   --init runs/edge3/best.pt --seed 3 --ema 0.999 --time-budget 118 --out runs/edge4 ${RESUME:+--resume}
-$P eval --checkpoint runs/edge4/best.pt --data data/synth --split test --out runs/edge4/eval
+$P train --data data/synth --preset edge --input-size 160 --online 9600 --epochs 12 --steps-per-epoch 300 \
+  --lr 1e-4 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 --fine-features \
+  --init runs/edge4/best.pt --seed 8 --ema 0.999 --time-budget 85 --out runs/edge8 ${RESUME:+--resume}
+$P train --data data/synth --preset edge --input-size 160 --online 9600 --epochs 12 --steps-per-epoch 300 \
+  --lr 5e-5 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 --fine-features \
+  --init runs/edge8/best.pt --seed 9 --ema 0.999 --time-budget 100 --out runs/edge9 ${RESUME:+--resume}
+$P eval --checkpoint runs/edge9/best.pt --data data/synth --split test --out runs/edge9/eval
 mkdir -p poselectr/assets
-cp runs/edge4/best.pt poselectr/assets/edge.pt
+cp runs/edge9/best.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
   --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}"
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test \
-  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge4/parity
+  --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge9/parity
