@@ -33,7 +33,7 @@
 #   6. 78 min from stage 5's best weights, 160 px, lr 5e-5 x 0.9, new scenes (--seed 9), all 12
 #      epochs: validation 57.1% after its first epoch, 58.7% at best (epoch 12). Stages 5 and 6
 #      were checked on a separate 6,597-crop validation root before the test split was run
-#      (docs/RESULTS.md, "A ninth stage ...": runs edge8 and edge9 there).
+#      (docs/RESULTS.md, "The shipped edge model, Dec 20": stages 8 and 9 there).
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
 # with or without VNNI and on ARM; minmax over 256 validation crops.
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
