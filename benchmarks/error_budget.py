@@ -24,8 +24,10 @@ ANGLE_BINS_DEG = (0.0, 10.0, 45.0, 135.0, 180.01)
 
 def residual_axis_angle(R_gt: np.ndarray, R_est: np.ndarray) -> tuple[np.ndarray, float]:
     """Axis (3,) in the model frame, unit, sign-free up to 180 deg, and angle [deg] of R_gt^T R_est."""
+    from runtime.metrics import rotation_error_deg
+
     d = R_gt.T @ R_est
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0))))
+    angle = rotation_error_deg(R_est, R_gt)  # the angle of R_gt^T R_est too: the same trace
     w = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
     if np.linalg.norm(w) > 1e-3:
         return w / np.linalg.norm(w), angle
@@ -65,7 +67,10 @@ def print_rotation_bins(records, per_object: dict) -> None:
     for name, row in per_object.items():
         if row["symmetric"]:
             continue
-        axes, angles = zip(*(residual_axis_angle(r.R_gt, r.R_est) for r in records if r.obj_id == row["obj_id"]))
+        pairs = [residual_axis_angle(r.R_gt, r.R_est) for r in records if r.obj_id == row["obj_id"]]
+        if not pairs:
+            continue
+        axes, angles = zip(*pairs)
         angles, axes = np.array(angles), np.abs(np.array(axes))
         share = np.histogram(angles, bins)[0] / len(angles) * 100
         big = axes[angles > 20.0]

@@ -6,14 +6,11 @@ import numpy as np
 import pytest
 
 from benchmarks.error_budget import residual_axis_angle
+from poselectr.symmetry import axis_angle_matrix
 
 
 def _rotation(axis, angle_deg: float) -> np.ndarray:
-    """Rodrigues: (3, 3) rotation by `angle_deg` about `axis`."""
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    t = np.radians(angle_deg)
-    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+    return axis_angle_matrix(np.asarray(axis, float), np.radians(angle_deg))
 
 
 @pytest.mark.parametrize("axis, angle", [([1, 0, 0], 60.0), ([0, 1, 1], 12.0), ([0, 0, 1], 180.0),
