@@ -139,6 +139,8 @@ class LossConfig:
     ||R_hat - nearest rotation||_F^2 to keep the raw output a rotation; without it, the network
     learnt to hedge between look-alike poses by shrinking R_hat towards rank 1 (the shipped
     model of Dec 2026 at singular values 1 / 0.4 / 0.2 on its asymmetric objects).
+    `eta_chordal`: `pm` also charges ||R_hat - R||_F, a turn's angle whatever the object's shape
+    (`losses.PointMatchingLoss`); 0 (default) leaves the point term alone.
     """
 
     kind: str = "pm"
@@ -146,6 +148,7 @@ class LossConfig:
     eta_translation: float = 1.0
     project_rotation: bool = True
     eta_orthogonal: float = 0.1
+    eta_chordal: float = 0.0
 
     def __post_init__(self) -> None:
         _check_choice("loss", self.kind, LOSS_KINDS)

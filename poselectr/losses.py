@@ -57,6 +57,13 @@ class PointMatchingLoss(torch.nn.Module):
         translation: the model's translation mode ("site" or "absolute").
         project_rotation: match points under the projected rotation, and add
             `eta_orthogonal` x mean ||raw - projected||_F^2 (reported as `loss_orth`).
+        eta_chordal: weight of the chordal rotation distance mean ||R_hat - R S||_F (reported
+            as `loss_chordal`; 0: off), against the symmetry transform S the point term chose.
+            It is 2 sqrt(2) sin(theta / 2) for a residual turn by theta about any axis. The point
+            term charges a turn by the radius the points sit at from its axis, so an elongated
+            object's spin about its long axis costs little (the dumbbell: points within 30 mm of
+            its bar, diameter 200 mm); this term charges every axis alike. (A continuous
+            symmetry is discretised into 64 steps, so its residual here is at most 0.07.)
 
     Why project: with the raw output in the point term, the loss is lowest for an uncertain
     pose at the average of its candidates, a shrunken matrix (all points pulled to the centre),
@@ -66,7 +73,7 @@ class PointMatchingLoss(torch.nn.Module):
 
     def __init__(self, points: torch.Tensor, sym_R: torch.Tensor, sym_t: torch.Tensor,
                  diameters: torch.Tensor, translation: str = "site", project_rotation: bool = False,
-                 eta_orthogonal: float = 0.0) -> None:
+                 eta_orthogonal: float = 0.0, eta_chordal: float = 0.0) -> None:
         super().__init__()
         self.register_buffer("points", points.float())
         self.register_buffer("sym_R", sym_R.float())
@@ -75,6 +82,7 @@ class PointMatchingLoss(torch.nn.Module):
         self.translation = translation
         self.project_rotation = project_rotation
         self.eta_orthogonal = eta_orthogonal
+        self.eta_chordal = eta_chordal
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                 obj_index: torch.Tensor, K: torch.Tensor, box: torch.Tensor, eta_rotation: float = 1.0,
@@ -107,13 +115,19 @@ class PointMatchingLoss(torch.nn.Module):
             orth = (raw - R_hat.detach()).pow(2).sum((1, 2)).mean()
             loss = loss + self.eta_orthogonal * orth
             parts["loss_orth"] = orth.detach()
+        if self.eta_chordal > 0:
+            # sqrt with an epsilon: the norm's gradient is undefined at a perfect rotation
+            diff = (R_hat - R_sym[rows, best]).pow(2).sum((1, 2))
+            chordal = (diff + 1e-8).sqrt().mean()
+            loss = loss + self.eta_chordal * chordal
+            parts["loss_chordal"] = chordal.detach()
         return loss, parts
 
 
 def point_matching_loss(points: dict[int, np.ndarray], symmetries: dict[int, tuple],
                         diameters: dict[int, float], obj_ids: list[int], translation: str,
                         n_points: int = 256, project_rotation: bool = False,
-                        eta_orthogonal: float = 0.0) -> PointMatchingLoss:
+                        eta_orthogonal: float = 0.0, eta_chordal: float = 0.0) -> PointMatchingLoss:
     """Build the loss for the objects `obj_ids` (obj_index order).
 
     Args:
@@ -131,7 +145,7 @@ def point_matching_loss(points: dict[int, np.ndarray], symmetries: dict[int, tup
     SR, ST = stack_symmetries(symmetries, obj_ids)
     return PointMatchingLoss(torch.tensor(np.stack(P)), SR, ST,
                              torch.tensor([float(diameters[o]) for o in obj_ids]), translation,
-                             project_rotation, eta_orthogonal)
+                             project_rotation, eta_orthogonal, eta_chordal)
 
 
 def stack_symmetries(symmetries: dict[int, tuple], obj_ids: list[int]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -141,7 +141,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     if tc.loss.kind == "pm":
         loss_fn = point_matching_loss(points, sym, diam, ids, cfg.model.translation,
                                       project_rotation=tc.loss.project_rotation,
-                                      eta_orthogonal=tc.loss.eta_orthogonal)
+                                      eta_orthogonal=tc.loss.eta_orthogonal,
+                                      eta_chordal=tc.loss.eta_chordal)
     # fused: one kernel for all parameters; the per-tensor loop cost ~10% of a CPU step.
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=tc.lr,
                            weight_decay=tc.weight_decay, fused=True)
@@ -234,6 +235,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
         sums = {"loss": 0.0, "loss_rot": 0.0, "loss_trans": 0.0, "seen": 0, "time": 0.0}
         if loss_fn is not None and loss_fn.project_rotation:
             sums["loss_orth"] = 0.0
+        if loss_fn is not None and loss_fn.eta_chordal > 0:
+            sums["loss_chordal"] = 0.0
         if coord_fn is not None:
             sums["loss_coord"] = sums["loss_visible"] = 0.0
         if epoch == start_epoch and resumed_sums:

@@ -66,6 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eta-orthogonal", type=float,
                    help="weight of ||R_hat - nearest rotation||_F^2 under --pm-rotation projected "
                         "(default 0.1)")
+    p.add_argument("--eta-chordal", type=float, metavar="W",
+                   help="pm loss: add W x ||R_hat - R||_F, which charges a turn about an object's "
+                        "long axis as much as any other (default 0: the point term only)")
     p.add_argument("--init", type=Path, metavar="CKPT",
                    help="start from this checkpoint's weights (fresh optimizer and schedule): a "
                         "second training stage; the model flags must match it")
@@ -128,6 +131,8 @@ def build_config(args: argparse.Namespace, num_objects: int):
         loss = replace(loss, project_rotation=args.pm_rotation == "projected")
     if args.eta_orthogonal is not None:
         loss = replace(loss, eta_orthogonal=args.eta_orthogonal)
+    if args.eta_chordal is not None:
+        loss = replace(loss, eta_chordal=args.eta_chordal)
     fields = {"backbone_freeze": args.freeze, "epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
               "lr_decay": args.lr_decay, "early_stop_patience": args.patience,
               "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,

@@ -240,3 +240,60 @@ def test_coordinate_loss_visibility_term_answers_to_the_mask():
     right = loss(_coord_pred(coords, visible), coords, visible, idx)[1]["loss_visible"]
     wrong = loss(_coord_pred(coords, 1 - visible), coords, visible, idx)[1]["loss_visible"]
     assert wrong > right + 1.0
+
+
+def _dumbbell_case(eta_chordal: float, symmetric: bool = False):
+    """A bar-like object along x (points within 15 mm of the axis, 200 mm long) and a function
+    giving the pm loss's parts for a prediction turned by `angle` about `axis` from the truth."""
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-0.1, 0.1, 400), rng.uniform(-0.015, 0.015, (400, 2))]
+    sym = symmetry_transforms(discrete=[np.diag([1.0, -1.0, -1.0, 1.0])]) if symmetric \
+        else (np.eye(3)[None], np.zeros((1, 3)))
+    loss_fn = point_matching_loss({1: pts}, {1: sym}, {1: 0.2}, [1], "site", project_rotation=True,
+                                  eta_orthogonal=0.1, eta_chordal=eta_chordal)
+    R = torch.tensor(axis_angle_matrix([0.3, -0.5, 0.2], 0.9), dtype=torch.float64)
+    t = torch.tensor([0.01, 0.02, 0.7], dtype=torch.float64)
+    box = torch.tensor([330.0, 270.0, 150.0], dtype=torch.float64)
+
+    def parts(axis, angle):
+        R_pred = R @ torch.tensor(axis_angle_matrix(axis, angle))
+        loss, p = loss_fn(_target(R_pred, t, box)[None], _target(R, t, box)[None], R[None].float(),
+                          t[None].float(), torch.zeros(1, dtype=torch.long), K[None].float(), box[None].float())
+        return loss.item(), {k: v.item() for k, v in p.items()}
+
+    return parts
+
+
+def test_chordal_term_charges_a_spin_about_the_long_axis_like_any_turn():
+    parts = _dumbbell_case(eta_chordal=0.5)
+    spin_loss, spin = parts([1.0, 0.0, 0.0], np.radians(60))
+    tilt_loss, tilt = parts([0.0, 1.0, 0.0], np.radians(60))
+    # the point term barely sees the spin (points within 15 mm of the bar's axis) ...
+    assert spin["loss_rot"] < 0.3 * tilt["loss_rot"]
+    # ... the chordal term charges both 2 sqrt(2) sin(30 deg), and adds exactly its weight times that
+    for p in (spin, tilt):
+        assert p["loss_chordal"] == pytest.approx(2 * np.sqrt(2) * np.sin(np.radians(30)), rel=1e-4)
+    off_loss, off = _dumbbell_case(eta_chordal=0.0)([1.0, 0.0, 0.0], np.radians(60))
+    assert "loss_chordal" not in off
+    assert spin_loss - off_loss == pytest.approx(0.5 * spin["loss_chordal"], rel=1e-4)
+    assert parts([1.0, 0.0, 0.0], 0.0)[1]["loss_chordal"] < 1e-3
+
+
+def test_chordal_term_forgives_the_declared_symmetry():
+    # a half turn about x is the object's symmetry: the term measures against the symmetric pose
+    parts = _dumbbell_case(eta_chordal=0.5, symmetric=True)
+    assert parts([1.0, 0.0, 0.0], np.pi)[1]["loss_chordal"] < 1e-3
+    assert _dumbbell_case(eta_chordal=0.5)([1.0, 0.0, 0.0], np.pi)[1]["loss_chordal"] == \
+        pytest.approx(2 * np.sqrt(2), rel=1e-4)
+
+
+def test_eta_chordal_reaches_the_loss_config_from_the_cli():
+    import argparse
+
+    from poselectr.commands.train import add_arguments, build_config
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg = build_config(p.parse_args(["--data", "x", "--eta-chordal", "0.2"]), num_objects=3)
+    assert cfg.train.loss.eta_chordal == 0.2
+    assert build_config(p.parse_args(["--data", "x"]), num_objects=3).train.loss.eta_chordal == 0.0
