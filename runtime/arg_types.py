@@ -10,6 +10,10 @@ from __future__ import annotations
 import argparse
 import math
 
+# `runtime.tracking.TrackerConfig.size`'s choices, here so the CLIs offer them without importing
+# numpy at startup; the first is the default.
+TRACK_SIZES = ("depth", "pose")
+
 
 def _integer(text: str) -> int:
     try:

@@ -2,8 +2,8 @@
 
 Export writes it, the runtime reads it: input size, normalization, colour order, translation
 and rotation parameterization (files without `rotation` predate it and are egocentric), objects
-(ids, names, diameters [m], symmetry, 3D box [m]), the model config and the calibration set's
-hash. One JSON document under the key ``poselectr``.
+(ids, names, diameters [m], symmetry, 3D box [m], outline points [m] for tracking), the model
+config and the calibration set's hash. One JSON document under the key ``poselectr``.
 
 Model I/O, fixed by schema version 1:
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
@@ -26,13 +26,28 @@ INPUT_OBJECT = "obj_index"
 OUTPUT_POSE = "pose"
 
 
+OUTLINE_POINTS = 64
+
+
 class MetadataError(PoselectrError, ValueError):
     """The model file's metadata is missing, malformed or of an unknown schema."""
 
 
+def _point(p: Any) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in p)  # ValueError for a point of another length
+    return (x, y, z)
+
+
 @dataclass(frozen=True)
 class ObjectInfo:
-    """One object the model knows. Lengths in metres."""
+    """One object the model knows. Lengths in metres.
+
+    `outline`: up to `OUTLINE_POINTS` points of the model's convex hull, model frame [m]: at any
+    pose the box of their projection is close to the box of the object's silhouette (the box a
+    detector draws, which the network was trained on), where the 3D box's centre is not (a cone
+    seen from above projects its centre 17% of the box off its silhouette's). Empty for files
+    exported before it existed; the tracker then centres boxes on the 3D box's centre.
+    """
 
     obj_id: int
     name: str
@@ -40,6 +55,7 @@ class ObjectInfo:
     symmetric: bool
     bbox_min: tuple[float, float, float]
     bbox_size: tuple[float, float, float]
+    outline: tuple[tuple[float, float, float], ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ObjectInfo:
@@ -48,7 +64,8 @@ class ObjectInfo:
         return cls(obj_id=int(d["obj_id"]), name=str(d["name"]), diameter=float(d["diameter"]),
                    symmetric=bool(d["symmetric"]),
                    bbox_min=tuple(float(v) for v in d["bbox_min"]),
-                   bbox_size=tuple(float(v) for v in d["bbox_size"]))
+                   bbox_size=tuple(float(v) for v in d["bbox_size"]),
+                   outline=tuple(_point(p) for p in d.get("outline", ())))
 
     def corners(self) -> list[tuple[float, float, float]]:
         """The 8 corners [m] of the model's axis-aligned 3D box."""

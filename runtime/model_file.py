@@ -19,7 +19,7 @@ import numpy as np
 
 from runtime.errors import PoselectrError
 from runtime.geometry import ROTATION_MODES, TRANSLATION_MODES
-from runtime.metadata import METADATA_KEY, MetadataError, ModelMetadata
+from runtime.metadata import METADATA_KEY, OUTLINE_POINTS, MetadataError, ModelMetadata
 
 COLOURS = ("RGB", "BGR")
 
@@ -152,6 +152,10 @@ def _metadata_problems(meta: ModelMetadata) -> list[str]:
         problems.append(f"crop_scale must be positive, got {meta.crop_scale!r}")
     if not meta.objects:
         problems.append("no objects")
+    for o in meta.objects:
+        if len(o.outline) > OUTLINE_POINTS or not np.all(np.isfinite(np.asarray(o.outline, dtype=float))):
+            problems.append(f"object {o.obj_id}'s outline must be at most {OUTLINE_POINTS} finite points, "
+                            f"got {len(o.outline)}")
     ids = [o.obj_id for o in meta.objects]
     if len(set(ids)) != len(ids):
         problems.append(f"object ids repeat: {ids}")

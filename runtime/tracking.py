@@ -1,8 +1,8 @@
 """Tracking by pose: the crop box of frame n+1 comes from the pose estimated in frame n.
 
 A detection (``--box``, a boxes-file entry, a detector) starts a track for its object; from then
-on the object's box comes from its last pose (centred on the projection of its 3D box centre,
-sized by its diameter at the pose's depth: `TrackerConfig.size`), so a live camera needs one box
+on the object's box comes from its last pose (centred where its outline projects, sized by its
+diameter at the pose's depth: `TrackerConfig.size`), so a live camera needs one box
 per object, not one per frame. That size is not the silhouette box a detector draws, by a factor
 that depends on the object and how it is seen; each track measures the factor once, on its first
 pose, against the box that started it, and keeps every later box at the starting box's scale.
@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from runtime.arg_types import TRACK_SIZES
 from runtime.errors import PoselectrError
 from runtime.geometry import focal, project_points
 from runtime.metadata import ObjectInfo
@@ -53,11 +54,14 @@ class TrackerConfig:
         patience: consecutive frames of invalid or jumping poses a track survives on its last
             good box (0: drop at the first).
         size: how a pose sizes the next box. ``depth`` (default): the side is the object's
-            diameter seen at the pose's depth (f d / z) and the centre is the projection of its 3D
-            box centre, so a wrong rotation moves neither; ``pose``: the projected 3D box at the
-            pose's rotation too (follows an object that turns end-on, but takes the rotation's
-            errors into the box: on the demo's tuning scene, seed 1, 35% tracked ADD(-S) against
-            44% for ``depth``). Either is kept at the starting box's scale.
+            diameter seen at the pose's depth (f d / z), so a wrong rotation does not change it,
+            and the centre is that of its outline's projected box (`ObjectInfo.outline`: where a
+            detector would centre it, as the network was trained), or the projection of its 3D
+            box centre for files without outlines; ``pose``: the side from the pose's
+            rotation too, the box of the projected outline (of the 3D box's corners without
+            outlines): it follows an object that turns end-on, but takes the rotation's errors
+            into the box (on the demo's tuning scenes, seeds 1-4, 81.0% tracked ADD(-S) against
+            81.9% for ``depth``, both with outlines). Either is kept at the starting box's scale.
         scale_range: bounds of the per-track factor (detector box side / the size above); a
             first pose whose box is off by more is not trusted to set it.
         min_separation: drop one of two tracks whose 3D box centres [m] come closer than this
@@ -76,7 +80,7 @@ class TrackerConfig:
     max_jump: float = 1.0
     min_inside: float = 0.5
     patience: int = 2
-    size: str = "depth"
+    size: str = TRACK_SIZES[0]
     scale_range: tuple[float, float] = (0.2, 1.5)
     min_separation: float = 1.0
     max_appearance: float = 0.0
@@ -92,8 +96,8 @@ class TrackerConfig:
             raise PoselectrError(f"min_separation is a factor >= 0 (0: no check), got {self.min_separation}")
         if not self.max_jump > 0:
             raise PoselectrError(f"max_jump must be positive (object diameters), got {self.max_jump}")
-        if self.size not in ("depth", "pose"):
-            raise PoselectrError(f"size is 'depth' or 'pose', got {self.size!r}")
+        if self.size not in TRACK_SIZES:
+            raise PoselectrError(f"size is one of {', '.join(TRACK_SIZES)}, got {self.size!r}")
         if self.patience < 0:
             raise PoselectrError(f"patience counts frames (>= 0), got {self.patience}")
         if not 0.0 < self.min_inside <= 1.0:
@@ -177,6 +181,8 @@ class PoseTracker:
         self.objects = {o.obj_id: o for o in objects}
         self.config = config or TrackerConfig()
         self.tracks: dict[int, Track] = {}
+        self.outlines = {o.obj_id: np.asarray(o.outline, dtype=np.float64).reshape(-1, 3)
+                         for o in self.objects.values() if o.outline}
 
     @property
     def needs_image(self) -> bool:
@@ -250,13 +256,19 @@ class PoseTracker:
             if tr.t is not None and np.linalg.norm(t - tr.t) > cfg.max_jump * obj.diameter:
                 self._reject(tr, f"pose jumped {np.linalg.norm(t - tr.t) * 1000:.0f} mm in one frame")
                 continue
-            proj = projected_box(obj, pose.R, t, K)
+            outline = self.outlines.get(pose.obj_id)
+            if outline is not None:
+                uv = project_points(outline, pose.R, t, K)
+                proj = np.r_[uv.min(axis=0), uv.max(axis=0) - uv.min(axis=0)]
+            else:
+                proj = projected_box(obj, pose.R, t, K)
             if not np.all(np.isfinite(proj)) or proj[2] <= 0 or proj[3] <= 0:
                 self._lose(tr, "the pose projects to no box")
                 continue
             cs = _centre_side(proj)
             if cfg.size == "depth":
-                cs[:2] = project_points(_box_centre(obj)[None], pose.R, t, K)[0]
+                if outline is None:
+                    cs[:2] = project_points(_box_centre(obj)[None], pose.R, t, K)[0]
                 cs[2] = focal(K) * obj.diameter / t[2]
             if tr.scale is None:
                 ratio = max(tr.box[2], tr.box[3]) / cs[2]

@@ -36,6 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="accuracy-aware int8 by pose drift: fall the most damaged layers back to "
                         "float until the mean ADD between int8 and fp32 poses on --val-data is "
                         "within this many mm")
+    p.add_argument("--models", type=Path, metavar="ROOT",
+                   help="a BOP dataset root whose meshes give the objects' outlines (the points "
+                        "the tracker centres boxes on), for checkpoints trained before they "
+                        "existed; default: the checkpoint's own")
     p.add_argument("--val-data", type=Path, help="BOP root for --max-add-drop (default: --calib)")
     p.add_argument("--val-split", default="test")
     p.add_argument("--val-samples", type=int, default=400)
@@ -94,6 +98,36 @@ def runtime_crops(root: Path, split: str, meta, samples: int, seed: int = 0):
     return np.stack(images).astype(np.float32), np.array(idx, dtype=np.int64)
 
 
+def with_outlines(objects: tuple, root: Path) -> tuple:
+    """`objects` with the outlines of the meshes under BOP root `root` filled in where missing.
+
+    Raises:
+        PoselectrError: `root` lacks one of the objects, or holds an object of another size
+            (the diameters differ by more than 1%: not the meshes the model was trained on).
+    """
+    from dataclasses import replace
+
+    from poselectr.data.bop import BopReader
+    from runtime.errors import PoselectrError
+
+    reader = BopReader(root)
+    out = []
+    for o in objects:
+        if o.outline:
+            out.append(o)
+            continue
+        if o.obj_id not in reader.objects:
+            raise PoselectrError(f"--models {root} has no object {o.obj_id} ({o.name}); pass the BOP "
+                                 "root the model was trained on")
+        theirs = reader.objects[o.obj_id].diameter
+        if abs(theirs - o.diameter) > 0.01 * o.diameter:
+            raise PoselectrError(f"--models {root}: object {o.obj_id} is {theirs * 1000:.1f} mm across "
+                                 f"there but {o.diameter * 1000:.1f} mm in the checkpoint; pass the "
+                                 "BOP root the model was trained on")
+        out.append(replace(o, outline=reader.info(o.obj_id).outline))
+    return tuple(out)
+
+
 def check_arguments(args: argparse.Namespace) -> None:
     """Refuse contradictory or out-of-range flags before any export work (and before --out is
     overwritten).
@@ -138,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     objects = objects_from_checkpoint(ckpt)
+    if args.models is not None:
+        objects = with_outlines(objects, args.models)
     meta = model_metadata(cfg, objects)
     calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
              if args.calib is not None else None)

@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from runtime.arg_types import TRACK_SIZES
+
 HELP = "run the shipped edge int8 model on a synthetic moving scene; print poses and ADD; save demo.rrd"
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
@@ -38,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--track-appearance", type=float, default=0.0, metavar="D",
                    help="with --track: drop a track whose box stops looking like its object "
                         "(colour-signature distance above D, 0..1; 0: no check)")
+    p.add_argument("--track-size", choices=TRACK_SIZES, default=TRACK_SIZES[0],
+                   help="with --track: how a pose sizes the next box (runtime.tracking.TrackerConfig)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-frame lines")
 
 
@@ -83,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     if args.track:
         from runtime.tracking import PoseTracker, TrackerConfig
 
-        tracker = PoseTracker(meta.objects, TrackerConfig(max_appearance=args.track_appearance))
+        tracker = PoseTracker(meta.objects, TrackerConfig(max_appearance=args.track_appearance,
+                                                          size=args.track_size))
     logger = None
     if not args.no_rerun:
         from viz.rerun_log import RerunLogger

@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
                               translation=m.translation, rotation=m.rotation, object_list=obj_ids, scene_ids=val_scenes)
     if args.val_limit and len(val_set) > args.val_limit:
         val_set.keep_only(fixed_subset(len(val_set), args.val_limit))
-    objects = tuple(reader.objects[i].info() for i in obj_ids)
+    objects = tuple(reader.info(i) for i in obj_ids)
     source = ("rendered online" if args.online else f"{len(train_scenes)} scenes")
     print(f"training {cfg.preset}/{cfg.variant} ({m.backbone}, {cfg.train.loss.kind} loss) on "
           f"{len(train_set)} crops per epoch of {len(obj_ids)} objects ({source}); validating on "

@@ -85,11 +85,13 @@ class BopObject:
         """True when BOP declares any symmetry: such objects are scored with ADD-S."""
         return bool(self.symmetries_continuous or self.symmetries_discrete)
 
-    def info(self) -> ObjectInfo:
-        """The object as the model file and the runtime carry it (`runtime.metadata.ObjectInfo`)."""
+    def info(self, outline: np.ndarray | None = None) -> ObjectInfo:
+        """The object as the model file and the runtime carry it (`runtime.metadata.ObjectInfo`),
+        with `outline` (M, 3) [m] (`poselectr.data.outline.outline_points`) when given."""
+        points = () if outline is None else tuple(tuple(float(c) for c in p) for p in outline)
         return ObjectInfo(obj_id=self.obj_id, name=self.name, diameter=float(self.diameter),
                           symmetric=self.symmetric, bbox_min=tuple(float(v) for v in self.min),
-                          bbox_size=tuple(float(v) for v in self.size))
+                          bbox_size=tuple(float(v) for v in self.size), outline=points)
 
 
 @dataclass(frozen=True)
@@ -229,6 +231,13 @@ class BopReader:
     def model_vertices(self, obj_id: int) -> np.ndarray:
         """All vertices of the object's PLY model -> (V, 3) float64 [m]."""
         return _read_ply_vertices(str(self.model_path(obj_id))).copy()
+
+    def info(self, obj_id: int) -> ObjectInfo:
+        """Object `obj_id` as a model file carries it, outline included (reads its PLY)."""
+        from poselectr.data.outline import outline_points
+
+        self._check_obj(obj_id)
+        return self.objects[obj_id].info(outline_points(self.model_vertices(obj_id)))
 
     def model_points(self, obj_id: int, n: int = 1000, seed: int = 0) -> np.ndarray:
         """Model points for the ADD/ADD-S metrics -> (min(n, V), 3) float64 [m].

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from runtime.arg_types import positive_seconds
+from runtime.arg_types import TRACK_SIZES, positive_seconds
 
 HELP = "run an exported .onnx model on a camera, video, image folder or stream"
 
@@ -54,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="drop a track whose box centre stops looking like the object it started on: D is the "
              "largest colour-signature distance allowed (Hellinger, 0..1; e.g. 0.5); 0 (default): no "
              "check. For one tracked object in clutter, where no second track can overlap it",
+    )
+    parser.add_argument(
+        "--track-size", choices=TRACK_SIZES, default=TRACK_SIZES[0],
+        help="how a pose sizes the next box: depth (default: the diameter at the pose's depth) or "
+             "pose (the box of its outline at the pose); see runtime.tracking.TrackerConfig",
     )
     parser.add_argument("--threads", type=int, default=2, help="inference threads (0: one per core)")
     parser.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
@@ -215,7 +220,8 @@ def run(args: argparse.Namespace) -> int:
     if schedule is not None and args.track is not False:
         from runtime.tracking import PoseTracker, TrackerConfig
 
-        tracker = PoseTracker(meta.objects, TrackerConfig(max_appearance=args.track_appearance))
+        tracker = PoseTracker(meta.objects, TrackerConfig(max_appearance=args.track_appearance,
+                                                          size=args.track_size))
 
     intrinsics = None
     if args.intrinsics:

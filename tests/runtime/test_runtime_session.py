@@ -145,3 +145,22 @@ def test_files_from_before_the_rotation_field_decode_egocentric(model_factory, h
     d = json.loads(helpers.make_metadata().to_json())
     del d["rotation"]
     assert PoseSession(model_factory(table, metadata_json=json.dumps(d))).metadata.rotation == "egocentric"
+
+
+def test_object_outlines_travel_in_the_metadata(model_factory, helpers, table):
+    from dataclasses import replace
+
+    meta = helpers.make_metadata()
+    outline = ((0.05, 0.0, -0.05), (0.0, 0.05, 0.05), (-0.05, -0.05, 0.0))
+    with_outline = replace(meta, objects=(replace(meta.objects[0], outline=outline),))
+    assert PoseSession(model_factory(table, with_outline)).metadata.objects[0].outline == outline
+    # files exported before outlines existed read as having none
+    d = json.loads(meta.to_json())
+    del d["objects"][0]["outline"]
+    assert PoseSession(model_factory(table, metadata_json=json.dumps(d))).metadata.objects[0].outline == ()
+    d["objects"][0]["outline"] = [[0.1, 0.2]]
+    with pytest.raises(MetadataError):
+        PoseSession(model_factory(table, metadata_json=json.dumps(d)))
+    too_many = replace(meta, objects=(replace(meta.objects[0], outline=((0.0, 0.0, 0.0),) * 65),))
+    with pytest.raises(MetadataError, match="outline must be at most 64 finite points"):
+        PoseSession(model_factory(table, too_many))

@@ -8,7 +8,15 @@ import pytest
 from runtime.errors import PoselectrError
 from runtime.metadata import ObjectInfo
 from runtime.postprocess import Pose
-from runtime.tracking import COASTING, LOST, STARTED, TRACKING, PoseTracker, TrackerConfig, projected_box
+from runtime.tracking import (
+    COASTING,
+    LOST,
+    STARTED,
+    TRACKING,
+    PoseTracker,
+    TrackerConfig,
+    projected_box,
+)
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 W, H = 640, 480
@@ -164,7 +172,7 @@ def test_bad_boxes_and_settings_are_one_line_errors():
         TrackerConfig(max_jump=0)
     with pytest.raises(PoselectrError, match="patience"):
         TrackerConfig(patience=-1)
-    with pytest.raises(PoselectrError, match="size is 'depth' or 'pose'"):
+    with pytest.raises(PoselectrError, match="size is one of depth, pose"):
         TrackerConfig(size="sphere")
 
 
@@ -271,3 +279,40 @@ def test_colour_signature_and_distance():
     assert signature_distance(a, b) > 0.9  # no bin in common
     with pytest.raises(PoselectrError, match="Hellinger"):
         TrackerConfig(max_appearance=1.5)
+
+
+def _turn(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _cone_with_outline():
+    """A cone (base radius 40 mm at z = -40 mm, apex at z = +40 mm) and its outline points."""
+    a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    base = np.c_[0.04 * np.cos(a), 0.04 * np.sin(a), np.full(24, -0.04)]
+    outline = np.vstack([base, [[0.0, 0.0, 0.04]]])
+    info = ObjectInfo(4, "cone", 0.0894, True, (-0.04, -0.04, -0.04), (0.08, 0.08, 0.08),
+                      outline=tuple(map(tuple, outline)))
+    return info, outline
+
+
+def test_depth_sizing_centres_the_box_on_the_outline_where_a_detector_would():
+    """Seen from 45 deg above, a cone's box centre projects 17% of its box off its silhouette's
+    centre: crops centred there sit outside the network's training shifts (the demo's cone lost
+    20 points of tracked accuracy to it)."""
+    from dataclasses import replace
+
+    cone, outline = _cone_with_outline()
+    R, t = _turn([1.0, 0.0, 0.0], -np.pi / 4), np.array([0.02, 0.01, 0.6])
+    uv = np.c_[(outline @ R.T + t)[:, :2] / (outline @ R.T + t)[:, 2:]] * 600.0 + [320.0, 240.0]
+    silhouette = 0.5 * (uv.min(0) + uv.max(0))
+    centres = {}
+    for name, obj in (("outline", cone), ("box", replace(cone, outline=()))):
+        tracker = PoseTracker([obj], TrackerConfig(velocity=False))
+        tracker.boxes([(4, tuple(projected_box(obj, R, t, K)))])
+        tracker.update([_pose(obj, t, R=R)], K, W, H)
+        centres[name] = _centre_side(tracker.tracks[4].box)
+    np.testing.assert_allclose(centres["outline"][:2], silhouette, atol=1e-6)
+    off = np.abs(centres["box"][:2] - silhouette).max() / centres["box"][2]
+    assert off > 0.1  # without the outline the box sits off the silhouette

@@ -1,0 +1,39 @@
+"""Outline points: their projected box is the silhouette's box, at any pose, from 64 points."""
+
+import numpy as np
+import pytest
+
+from poselectr.data.outline import outline_points
+from poselectr.symmetry import axis_angle_matrix
+from poselectr.synth.objects import builtin_object
+
+K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+
+
+def _box(points, R, t):
+    cam = points @ R.T + t
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return np.r_[uv.min(0), uv.max(0)]
+
+
+@pytest.mark.parametrize("name", ["cone", "dumbbell", "mug"])
+def test_the_outline_boxes_the_silhouette_at_any_pose(name):
+    v = builtin_object(name).vertices.astype(np.float64)
+    out = outline_points(v)
+    assert len(out) == 64 < len(v)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        R = axis_angle_matrix(rng.normal(size=3), rng.uniform(0, np.pi))
+        t = np.r_[rng.uniform(-0.2, 0.2, 2), rng.uniform(0.35, 1.0)]
+        full, ours = _box(v, R, t), _box(out, R, t)
+        side = max(full[2] - full[0], full[3] - full[1])
+        # the hull's points lie inside the silhouette, so the box only shrinks, by a little
+        assert np.all(ours[:2] >= full[:2] - 1e-9) and np.all(ours[2:] <= full[2:] + 1e-9)
+        assert np.abs(ours - full).max() < 0.03 * side
+
+
+def test_small_and_flat_meshes_keep_their_points():
+    tetra = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], dtype=float)
+    np.testing.assert_array_equal(np.sort(outline_points(tetra), axis=0), np.sort(tetra, axis=0))
+    square = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.05, 0.05, 0]], dtype=float)
+    assert len(outline_points(square)) == 5  # no 3D hull: all of them
