@@ -69,7 +69,8 @@ $P eval --checkpoint runs/edge9/best.pt --data data/synth --split test --out run
 mkdir -p poselectr/assets
 cp runs/edge9/best.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
-  --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}"
+  --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}" \
+  --models data/synth
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test \
   --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge9/parity
