@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from poselectr.symmetry import axis_angle_matrix
 from runtime.errors import PoselectrError
 from runtime.metadata import ObjectInfo
 from runtime.postprocess import Pose
@@ -281,12 +282,6 @@ def test_colour_signature_and_distance():
         TrackerConfig(max_appearance=1.5)
 
 
-def _turn(axis, angle):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
 def _cone_with_outline():
     """A cone (base radius 40 mm at z = -40 mm, apex at z = +40 mm) and its outline points."""
     a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
@@ -304,7 +299,7 @@ def test_depth_sizing_centres_the_box_on_the_outline_where_a_detector_would():
     from dataclasses import replace
 
     cone, outline = _cone_with_outline()
-    R, t = _turn([1.0, 0.0, 0.0], -np.pi / 4), np.array([0.02, 0.01, 0.6])
+    R, t = axis_angle_matrix([1.0, 0.0, 0.0], -np.pi / 4), np.array([0.02, 0.01, 0.6])
     uv = np.c_[(outline @ R.T + t)[:, :2] / (outline @ R.T + t)[:, 2:]] * 600.0 + [320.0, 240.0]
     silhouette = 0.5 * (uv.min(0) + uv.max(0))
     centres = {}
@@ -316,3 +311,23 @@ def test_depth_sizing_centres_the_box_on_the_outline_where_a_detector_would():
     np.testing.assert_allclose(centres["outline"][:2], silhouette, atol=1e-6)
     off = np.abs(centres["box"][:2] - silhouette).max() / centres["box"][2]
     assert off > 0.1  # without the outline the box sits off the silhouette
+
+
+def test_pose_sizing_uses_the_outline_so_a_spin_about_a_round_axis_keeps_the_box():
+    """With corners, a cone spun about its own axis changes its box by pixels; its outline
+    (24 base points + apex) looks the same after a turn by one of its 24 steps."""
+    from dataclasses import replace
+
+    cone, _ = _cone_with_outline()
+    tilt, t = axis_angle_matrix([1.0, 0.3, 0.0], 0.8), np.array([0.05, -0.02, 0.55])
+    spun = tilt @ axis_angle_matrix([0.0, 0.0, 1.0], 3 * 2 * np.pi / 24)
+    ratio = {}
+    for name, obj in (("outline", cone), ("corners", replace(cone, outline=()))):
+        tracker = PoseTracker([obj], TrackerConfig(velocity=False, size="pose"))
+        tracker.boxes([(4, tuple(projected_box(obj, tilt, t, K)))])
+        tracker.update([_pose(obj, t, R=tilt)], K, W, H)
+        first = tracker.tracks[4].box[2]
+        tracker.update([_pose(obj, t, R=spun)], K, W, H)
+        ratio[name] = tracker.tracks[4].box[2] / first
+    assert ratio["outline"] == pytest.approx(1.0, abs=1e-6)
+    assert abs(ratio["corners"] - 1.0) > 0.03
