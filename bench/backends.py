@@ -49,7 +49,8 @@ def ov_config(threads: int, precision: str = "f32") -> dict:
 
 
 def make_predictor(backend: str, model, path: Path, threads: int):
-    """fn(images (B,3,S,S) float32, obj_index (B,) int64) -> (B, 12), for evaluate.predict."""
+    """fn(images (B,3,S,S) float32, obj_index (B,) int64, geometry (B,3)) -> (B, 12), for
+    evaluate.predict."""
     import numpy as np
 
     if backend == "torch-fp32":
@@ -65,13 +66,13 @@ def make_predictor(backend: str, model, path: Path, threads: int):
         return PoseSession(path, threads=threads).infer
     import openvino as ov
 
-    from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
+    from bench.setups import _openvino_feed
 
     compiled = ov.Core().compile_model(
         str(path), "CPU", ov_config(threads, "bf16" if backend.endswith("bf16") else "f32"))
 
-    def ov_predict(images, obj_index):
-        res = compiled({INPUT_IMAGE: images, INPUT_OBJECT: obj_index})
+    def ov_predict(images, obj_index, geometry):
+        res = compiled(_openvino_feed(compiled, images, obj_index, geometry))
         return np.asarray(res[compiled.output(0)], np.float32)
 
     return ov_predict

@@ -23,10 +23,24 @@ def _status_mb(key: str) -> float:
 
 
 def _inputs(batch: int, size: int):
+    """(images, obj_index, geometry): random crops of object 0, cut at a plausible off-axis box
+    (the geometry input only models trained with --crop-geometry read)."""
     import numpy as np
 
     x = np.random.default_rng(0).standard_normal((batch, 3, size, size)).astype(np.float32)
-    return x, np.zeros(batch, np.int64)
+    geometry = np.tile(np.array([[0.15, -0.1, 0.25]], np.float32), (batch, 1))
+    return x, np.zeros(batch, np.int64), geometry
+
+
+def _openvino_feed(model, x, idx, geometry) -> dict:
+    """The OpenVINO feed of the inputs `model` has (the geometry only where the graph takes it)."""
+    from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT
+
+    names = {n for i in model.inputs for n in i.get_names()}
+    feed = {INPUT_IMAGE: x, INPUT_OBJECT: idx}
+    if INPUT_GEOMETRY in names:
+        feed[INPUT_GEOMETRY] = geometry
+    return feed
 
 
 def _setup_torch(spec: dict):
@@ -46,19 +60,19 @@ def _setup_torch(spec: dict):
         torch.manual_seed(0)
         model = build_model(ModelConfig(**spec["model_config"])).eval()
     info["load_s"] = time.perf_counter() - t0
-    x, idx = _inputs(spec["batch"], spec["input_size"])
-    xt, it = torch.from_numpy(x), torch.from_numpy(idx)
+    x, idx, geo = _inputs(spec["batch"], spec["input_size"])
+    xt, it, gt = torch.from_numpy(x), torch.from_numpy(idx), torch.from_numpy(geo)
 
     def fn():
         with torch.inference_mode():
-            model(xt, it)
+            model(xt, it, gt)
 
     return fn, info, None
 
 
 def _ort_session(path: str, threads: int, options: dict | None):
     """The runtime's PoseSession, or (with `options`) a raw session from the runtime's session
-    options plus ``options["config"]`` entries; returns (run(images, idx), info)."""
+    options plus ``options["config"]`` entries; returns (run(images, idx, geometry), info)."""
     import onnxruntime as ort
 
     from runtime.session import PoseSession
@@ -69,9 +83,18 @@ def _ort_session(path: str, threads: int, options: dict | None):
     so = PoseSession._options(threads, options.get("optimization", "all"), options.get("spinning", False))
     for k, v in (options.get("config") or {}).items():
         so.add_session_config_entry(k, str(v))
+    from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT
+
     sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-    names = [i.name for i in sess.get_inputs()]
-    return (lambda images, idx: sess.run(None, {names[0]: images, names[1]: idx})), {}
+    takes_geometry = INPUT_GEOMETRY in [i.name for i in sess.get_inputs()]
+
+    def run(images, idx, geometry):
+        feed = {INPUT_IMAGE: images, INPUT_OBJECT: idx}
+        if takes_geometry:
+            feed[INPUT_GEOMETRY] = geometry
+        return sess.run(None, feed)
+
+    return run, {}
 
 
 def _setup_ort(spec: dict):
@@ -81,27 +104,28 @@ def _setup_ort(spec: dict):
     t0 = time.perf_counter()
     infer, extra = _ort_session(spec["path"], spec["threads"], spec.get("options"))
     info.update(extra, load_s=time.perf_counter() - t0)
-    x, idx = _inputs(spec["batch"], spec["input_size"])
-    return (lambda: infer(x, idx)), info, None
+    x, idx, geo = _inputs(spec["batch"], spec["input_size"])
+    return (lambda: infer(x, idx, geo)), info, None
 
 
 def _setup_openvino(spec: dict):
     import openvino as ov
 
-    from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
+    from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT
 
     info = {"rss_after_import_mb": _status_mb("VmRSS"), "versions": {"openvino": ov.get_version()}}
     B, S = spec["batch"], spec["input_size"]
     t0 = time.perf_counter()
     core = ov.Core()
     model = core.read_model(spec["path"])
-    model.reshape({INPUT_IMAGE: [B, 3, S, S], INPUT_OBJECT: [B]})
+    x, idx, geo = _inputs(B, S)
+    feed = _openvino_feed(model, x, idx, geo)
+    model.reshape({INPUT_IMAGE: [B, 3, S, S], INPUT_OBJECT: [B], INPUT_GEOMETRY: [B, 3]} if INPUT_GEOMETRY in feed
+                  else {INPUT_IMAGE: [B, 3, S, S], INPUT_OBJECT: [B]})
     compiled = core.compile_model(model, "CPU", ov_config(spec["threads"], spec.get("precision", "f32")))
     req = compiled.create_infer_request()
     info["load_s"] = time.perf_counter() - t0
     info["precision"] = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
-    x, idx = _inputs(B, S)
-    feed = {INPUT_IMAGE: x, INPUT_OBJECT: idx}
     return (lambda: req.infer(feed)), info, None
 
 

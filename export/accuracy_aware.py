@@ -38,7 +38,8 @@ class AccuracyAwareResult:
 
 
 def rank_by_quantization_error(fp32_path: Path, int8_path: Path, images: np.ndarray,
-                               obj_index: np.ndarray, samples: int = 16) -> list[tuple[str, float]]:
+                               obj_index: np.ndarray, samples: int = 16,
+                               geometry: np.ndarray | None = None) -> list[tuple[str, float]]:
     """(node name, SQNR dB) for quantized nodes, worst (lowest SQNR) first."""
     from onnxruntime.quantization.qdq_loss_debug import (
         collect_activations,
@@ -54,8 +55,9 @@ def rank_by_quantization_error(fp32_path: Path, int8_path: Path, images: np.ndar
         modify_model_output_intermediate_tensors(str(fp32_path), str(aug_f))
         modify_model_output_intermediate_tensors(str(int8_path), str(aug_q))
         n = min(samples, len(images))
-        acts_f = collect_activations(str(aug_f), ArrayReader(images[:n], obj_index[:n]))
-        acts_q = collect_activations(str(aug_q), ArrayReader(images[:n], obj_index[:n]))
+        geo = None if geometry is None else geometry[:n]
+        acts_f = collect_activations(str(aug_f), ArrayReader(images[:n], obj_index[:n], geometry=geo))
+        acts_q = collect_activations(str(aug_q), ArrayReader(images[:n], obj_index[:n], geometry=geo))
     errors = compute_activation_error(create_activation_matching(acts_q, acts_f))
     worst: dict[str, float] = {}
     for tensor, err in errors.items():
@@ -87,27 +89,29 @@ def quantize_with_accuracy_control(
     fp32_path: Path, out_path: Path, images: np.ndarray, obj_index: np.ndarray,
     evaluate: Evaluator, max_drop: float, method: str = "minmax", step: int = 2,
     max_trials: int = 12, reduce_range: bool = False, weights: str = "portable",
+    geometry: np.ndarray | None = None,
 ) -> AccuracyAwareResult:
-    """See module doc. `max_drop` in accuracy points (percent)."""
+    """See module doc. `max_drop` in accuracy points (percent); `geometry`: the calibration
+    crops' (N, 3) geometry, for a model that reads it."""
     fp32_acc = evaluate(fp32_path)
     exclude = list(default_float_nodes(fp32_path))
     res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
-                        reduce_range=reduce_range, weights=weights)
+                        reduce_range=reduce_range, weights=weights, geometry=geometry)
     acc = evaluate(out_path)
     trials = [{"excluded": len(exclude), "accuracy": acc}]
     fell_back: list[str] = []
     ranking = None
     while fp32_acc - acc > max_drop and len(trials) <= max_trials:
         if ranking is None:
-            ranking = [n for n, _ in rank_by_quantization_error(fp32_path, out_path, images,
-                                                                 obj_index) if n not in exclude]
+            ranking = [n for n, _ in rank_by_quantization_error(fp32_path, out_path, images, obj_index,
+                                                                 geometry=geometry) if n not in exclude]
         if not ranking:
             break
         batch, ranking = ranking[:step], ranking[step:]
         fell_back += batch
         exclude += batch
         res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
-                            reduce_range=reduce_range, weights=weights)
+                            reduce_range=reduce_range, weights=weights, geometry=geometry)
         acc = evaluate(out_path)
         trials.append({"excluded": len(exclude), "accuracy": acc, "fell_back": batch})
     return AccuracyAwareResult(res, fp32_acc, acc, fell_back, trials)

@@ -49,12 +49,14 @@ def emulated_python(target: str = "aarch64") -> Path:
 
 
 def emulated_outputs(model: Path, images: np.ndarray, obj_index: np.ndarray, target: str = "aarch64",
-                     threads: int = 1, timeout_s: float = 3600.0) -> tuple[np.ndarray, dict]:
+                     threads: int = 1, timeout_s: float = 3600.0,
+                     geometry: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """(outputs (N, 12) float32, facts) of `model` on the crops under the emulated `target`.
 
     Args:
         model: an exported .onnx file.
         images: (N, 3, S, S) float32 preprocessed crops; obj_index: (N,) int64.
+        geometry: (N, 3) float32 crop geometry, for a model that reads it.
         target: the architecture to emulate.
         threads: intra-op threads of the emulated session.
         timeout_s: wall-clock limit of the emulated run [s].
@@ -67,8 +69,11 @@ def emulated_outputs(model: Path, images: np.ndarray, obj_index: np.ndarray, tar
     root = checkout_root()
     with tempfile.TemporaryDirectory(prefix="poselectr-emu-") as tmp:
         inputs, out = Path(tmp) / "inputs.npz", Path(tmp) / "outputs.npz"
-        np.savez(inputs, images=np.ascontiguousarray(images, dtype=np.float32),
-                 obj_index=np.asarray(obj_index, dtype=np.int64))
+        arrays = {"images": np.ascontiguousarray(images, dtype=np.float32),
+                  "obj_index": np.asarray(obj_index, dtype=np.int64)}
+        if geometry is not None:
+            arrays["geometry"] = np.asarray(geometry, dtype=np.float32)
+        np.savez(inputs, **arrays)
         env = {**os.environ, "POSELECTR_CHECKOUT": str(root)}
         cmd = [str(python), "-m", "runtime.batch_infer", "--model", str(Path(model).resolve()),
                "--inputs", str(inputs), "--out", str(out), "--threads", str(threads)]
@@ -84,7 +89,7 @@ def emulated_outputs(model: Path, images: np.ndarray, obj_index: np.ndarray, tar
 
 
 class ReplayPredictor:
-    """A predictor (images, obj_index) -> outputs that hands out precomputed outputs in order.
+    """A predictor (images, obj_index, geometry) -> outputs that hands out precomputed outputs in order.
 
     The emulated run happens once for all crops (starting the emulated interpreter costs seconds);
     the evaluation code then asks for batch after batch, in the same order, as from a session.
@@ -94,7 +99,7 @@ class ReplayPredictor:
     def __init__(self, images: np.ndarray, outputs: np.ndarray) -> None:
         self.images, self.outputs, self.at = images, outputs, 0
 
-    def __call__(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+    def __call__(self, images: np.ndarray, obj_index: np.ndarray, geometry: np.ndarray | None = None) -> np.ndarray:
         n = len(images)
         if self.at + n > len(self.outputs) or not np.array_equal(images, self.images[self.at:self.at + n]):
             raise PoselectrError("the replayed crops differ from those the emulated run saw")

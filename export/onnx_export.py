@@ -26,7 +26,7 @@ import onnx
 import torch
 
 from runtime.errors import PoselectrError
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, ModelMetadata
+from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, ModelMetadata
 from runtime.model_file import set_metadata, write_model
 
 SUPPORTED_OPSETS = range(13, 22)
@@ -81,7 +81,7 @@ def fixed_point_steps_needed(model: torch.nn.Module, images: torch.Tensor,
     handles = [m.register_forward_pre_hook(hook(n)) for n, m in layers.items()]
     try:
         for i in range(0, len(images), batch):
-            model(images[i:i + batch], obj_index[i:i + batch])
+            model.features(images[i:i + batch])  # the attention blocks: the head is not needed
     finally:
         for h in handles:
             h.remove()
@@ -113,7 +113,7 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
         opset: ONNX opset to write (13..21).
         dynamic_batch: keep the batch axis symbolic (else fixed to 1).
         sparsemax: "fixed-point" (sort-free, faster in ONNX Runtime) or "sort" (TopK).
-        probe: (images (N,3,S,S) float32, obj_index (N,) int64) crops like the deployed ones,
+        probe: (images (N,3,S,S) float32, obj_index (N,) int64[, geometry (N,3)]) crops like the deployed ones,
             e.g. the calibration set: the fixed point's steps are counted on them, and the
             export is checked against PyTorch on (up to 16 of) them. Default: random crops.
     """
@@ -123,18 +123,25 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
     if sparsemax not in SPARSEMAX_FORMS:
         raise PoselectrError(f"unknown sparsemax form {sparsemax!r}; use one of "
                              f"{', '.join(SPARSEMAX_FORMS)}")
+    takes_geometry = getattr(getattr(model, "head", None), "geometry", None) is not None
+    if takes_geometry != metadata.crop_geometry:
+        raise PoselectrError(f"the metadata says crop_geometry={metadata.crop_geometry} but the model "
+                             f"{'reads' if takes_geometry else 'does not read'} the crop geometry")
     t0 = time.perf_counter()
     model = model.float().eval().to(memory_format=torch.contiguous_format)
     s = metadata.input_size
-    x = torch.randn(2 if dynamic_batch else 1, 3, s, s, generator=torch.Generator().manual_seed(0))
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2 if dynamic_batch else 1, 3, s, s, generator=gen)
     idx = torch.zeros(x.shape[0], dtype=torch.long)
-    checks = [(x, idx)]
+    checks = [(x, idx, _random_geometry(x.shape[0], gen))]
     if probe is not None:
         images, obj = torch.as_tensor(probe[0], dtype=torch.float32), torch.as_tensor(probe[1])
         if images.ndim != 4 or tuple(images.shape[1:]) != (3, s, s) or len(obj) != len(images):
             raise PoselectrError(f"probe crops must be (N, 3, {s}, {s}) with N object indices, "
                                  f"got {tuple(images.shape)} and {tuple(obj.shape)}")
-        checks.append((images[:16], obj[:16].long()))
+        geo = (torch.as_tensor(probe[2], dtype=torch.float32)[:16] if len(probe) > 2 and probe[2] is not None
+               else _random_geometry(min(16, len(images)), gen))
+        checks.append((images[:16], obj[:16].long(), geo))
     else:
         images, obj = x, idx
     steps: dict[str, int] = {}
@@ -142,10 +149,12 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
         steps = {name: k + SPARSEMAX_STEP_MARGIN
                  for name, k in fixed_point_steps_needed(model, images, obj.long()).items()}
     buf = io.BytesIO()
-    axes = {INPUT_IMAGE: {0: "batch"}, INPUT_OBJECT: {0: "batch"}, OUTPUT_POSE: {0: "batch"}}
+    names = [INPUT_IMAGE, INPUT_OBJECT] + ([INPUT_GEOMETRY] if takes_geometry else [])
+    axes = {n: {0: "batch"} for n in [*names, OUTPUT_POSE]}
+    args = (x, idx, checks[0][2]) if takes_geometry else (x, idx)
     with warnings.catch_warnings(), fixed_point_sparsemax(model, steps):
         warnings.simplefilter("ignore")  # tracer warnings on the input-shape checks
-        torch.onnx.export(model, (x, idx), buf, input_names=[INPUT_IMAGE, INPUT_OBJECT],
+        torch.onnx.export(model, args, buf, input_names=names,
                           output_names=[OUTPUT_POSE], opset_version=opset, dynamo=False,
                           dynamic_axes=axes if dynamic_batch else None, do_constant_folding=True)
     proto = onnx.load_from_string(buf.getvalue())
@@ -166,10 +175,11 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
     check_static_graph(proto)
     set_metadata(proto, metadata)
     diff = 0.0
-    for xi, ii in checks if dynamic_batch else [(c[0][:1], c[1][:1]) for c in checks]:
+    for xi, ii, gi in checks if dynamic_batch else [(c[0][:1], c[1][:1], c[2][:1]) for c in checks]:
         with torch.no_grad():
-            ref = model(xi, ii).numpy()  # the exact sort form: fixed_point_sparsemax is undone
-        got = run_onnx_bytes(proto.SerializeToString(), xi.numpy(), ii.numpy())
+            ref = model(xi, ii, gi).numpy()  # the exact sort form: fixed_point_sparsemax is undone
+        got = run_onnx_bytes(proto.SerializeToString(), xi.numpy(), ii.numpy(),
+                             gi.numpy() if takes_geometry else None)
         diff = max(diff, float(np.abs(got - ref).max()))
     if not diff < 1e-3:
         raise RuntimeError(f"exported graph disagrees with PyTorch by {diff:.3g}; not written")
@@ -193,12 +203,22 @@ def check_static_graph(proto: onnx.ModelProto) -> None:
         raise RuntimeError(f"exported graph contains {bad}: the graph basis is not a constant")
 
 
-def run_onnx_bytes(model_bytes: bytes, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+def run_onnx_bytes(model_bytes: bytes, images: np.ndarray, obj_index: np.ndarray,
+                   geometry: np.ndarray | None = None) -> np.ndarray:
     import onnxruntime as ort
 
     sess = ort.InferenceSession(model_bytes, providers=["CPUExecutionProvider"])
-    return sess.run(None, {INPUT_IMAGE: images.astype(np.float32),
-                           INPUT_OBJECT: obj_index.astype(np.int64)})[0]
+    feeds = {INPUT_IMAGE: images.astype(np.float32), INPUT_OBJECT: obj_index.astype(np.int64)}
+    if geometry is not None:
+        feeds[INPUT_GEOMETRY] = geometry.astype(np.float32)
+    return sess.run(None, feeds)[0]
+
+
+def _random_geometry(n: int, gen: torch.Generator) -> torch.Tensor:
+    """(n, 3) crop geometries of plausible boxes (rays within +-0.4, sizes 0.05-0.45 of f), for
+    the checks of a model that reads them; ignored by the others."""
+    u = torch.rand(n, 3, generator=gen)
+    return torch.stack([0.8 * u[:, 0] - 0.4, 0.8 * u[:, 1] - 0.4, 0.05 + 0.4 * u[:, 2]], dim=1)
 
 
 def _opset(proto: onnx.ModelProto) -> int:

@@ -44,7 +44,7 @@ import numpy as np
 import onnx
 
 from runtime.errors import PoselectrError
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
+from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
 from runtime.model_file import read_metadata, set_metadata, write_model
 
 METHODS = ("minmax", "percentile", "entropy")
@@ -70,10 +70,13 @@ class QuantizeResult:
 
 
 class ArrayReader:
-    """onnxruntime CalibrationDataReader over (N,3,S,S) images and (N,) object indices."""
+    """onnxruntime CalibrationDataReader over (N,3,S,S) images and (N,) object indices, and the
+    crops' (N,3) geometry for a model that reads it."""
 
-    def __init__(self, images: np.ndarray, obj_index: np.ndarray, batch_size: int = 1) -> None:
+    def __init__(self, images: np.ndarray, obj_index: np.ndarray, batch_size: int = 1,
+                 geometry: np.ndarray | None = None) -> None:
         self.images, self.obj_index, self.batch_size = images, obj_index, batch_size
+        self.geometry = geometry
         self.pos = 0
 
     def get_next(self) -> dict | None:
@@ -81,8 +84,11 @@ class ArrayReader:
             return None
         sl = slice(self.pos, self.pos + self.batch_size)
         self.pos += self.batch_size
-        return {INPUT_IMAGE: self.images[sl].astype(np.float32),
+        feed = {INPUT_IMAGE: self.images[sl].astype(np.float32),
                 INPUT_OBJECT: self.obj_index[sl].astype(np.int64)}
+        if self.geometry is not None:
+            feed[INPUT_GEOMETRY] = self.geometry[sl].astype(np.float32)
+        return feed
 
     def rewind(self) -> None:
         self.pos = 0
@@ -136,7 +142,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                   per_channel: bool = True, activation_type: str = "QUInt8",
                   op_types: Sequence[str] | None = None,
                   extra_options: dict | None = None, reduce_range: bool = False,
-                  weights: str = "portable") -> QuantizeResult:
+                  weights: str = "portable", geometry: np.ndarray | None = None) -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
     Args:
@@ -157,6 +163,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             saturate there, at the cost of one bit of weight precision.
         weights: "portable" (uint8 GEMM weights, int8 depthwise: exact on every CPU) or "s8"
             (int8 everywhere: for VNNI x86-64 and ARM only; saturates on AVX2-only x86-64).
+        geometry: (N, 3) float32 crop geometry of the calibration crops; required by a model
+            that reads it (`metadata.crop_geometry`).
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -172,6 +180,11 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             f"calibration crops are {tuple(images.shape[1:])} but the model takes "
             f"(3, {meta.input_size}, {meta.input_size}); rebuild the calibration set for it"
         )
+    if meta.crop_geometry and (geometry is None or np.shape(geometry) != (len(images), 3)):
+        raise PoselectrError(f"{fp32_path} reads each crop's geometry: calibrate it with the crops' "
+                             f"(N, 3) geometry (from a BOP root: --calib ROOT), got "
+                             f"{None if geometry is None else np.shape(geometry)}")
+    geometry = geometry if meta.crop_geometry else None
     exclude = list(default_float_nodes(fp32_path) if exclude is None else exclude)
     calib = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
              "entropy": CalibrationMethod.Entropy}[method]
@@ -194,9 +207,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         cache = None
         if method == "entropy":
             cache = Path(tmp) / "ranges.json"
-            _entropy_ranges(pre, Path(tmp), images, obj_index, cache)
+            _entropy_ranges(pre, Path(tmp), images, obj_index, cache, geometry=geometry)
         with _ClippedBiasWarningsDropped(weights == "portable"):
-            quantize_static(str(pre), str(q), ArrayReader(images, obj_index),
+            quantize_static(str(pre), str(q), ArrayReader(images, obj_index, geometry=geometry),
                             quant_format=QuantFormat.QDQ,
                             op_types_to_quantize=list(op_types or OP_TYPES_TO_QUANTIZE),
                             per_channel=per_channel, activation_type=getattr(QuantType, activation_type),
@@ -287,7 +300,8 @@ def fit_uint8_weight_biases(proto: onnx.ModelProto, fp32: onnx.ModelProto) -> in
 
 
 def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.ndarray,
-                    cache: Path, num_bins: int = 2048, num_quantized_bins: int = 128) -> None:
+                    cache: Path, num_bins: int = 2048, num_quantized_bins: int = 128,
+                    geometry: np.ndarray | None = None) -> None:
     """Entropy (KL) ranges with a real histogram, written as ORT's calibration cache.
 
     quantize_static does not pass the histogram sizes through, and its Entropy default (128
@@ -301,7 +315,7 @@ def _entropy_ranges(model: Path, tmp: Path, images: np.ndarray, obj_index: np.nd
         calibrate_method=CalibrationMethod.Entropy,
         extra_options={"symmetric": False, "num_bins": num_bins,
                        "num_quantized_bins": num_quantized_bins})
-    calibrator.collect_data(ArrayReader(images, obj_index))
+    calibrator.collect_data(ArrayReader(images, obj_index, geometry=geometry))
     save_tensors_data(calibrator.compute_data(), cache)
 
 

@@ -87,6 +87,6 @@ def model_metadata(cfg: Config, objects, calibration_hash: str = "") -> ModelMet
 
     return ModelMetadata(input_size=cfg.model.input_size, objects=tuple(objects),
                          translation=cfg.model.translation, rotation=cfg.model.rotation,
-                         preset=cfg.preset, variant=cfg.variant,
+                         preset=cfg.preset, variant=cfg.variant, crop_geometry=cfg.model.crop_geometry,
                          model_config=cfg.to_dict()["model"], calibration_hash=calibration_hash,
                          version=__version__)

@@ -77,6 +77,9 @@ class ModelConfig:
     # Also feed the backbone's stride-8 features into the token grid (EfficientNet-Lite0 only;
     # see `PoseLecTr.grid`): a finer view of the object's outline, for its apparent size (depth).
     fine_features: bool = False
+    # Also feed the head where the crop sits in its frame (`runtime.geometry.crop_geometry`): the
+    # radial stretch of an off-axis object, which the crop cannot show, biases its depth.
+    crop_geometry: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("backbone", self.backbone, BACKBONES)

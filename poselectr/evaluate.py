@@ -1,10 +1,12 @@
 """Evaluation, the one recipe: crops of a BOP split, any predictor, ADD(-S) per object.
 
 Backend-agnostic on purpose: a predictor is any `fn(images (B,3,S,S) float32, obj_index (B,)
-int64) -> (B, 12) float32`, so PyTorch (`torch_predictor`), ONNX Runtime and OpenVINO sessions
-(`runtime.session.open_session(...).infer`), fp32 or int8, are scored by the same code:
-`evaluation_set(...)` cuts the crops once, `.evaluate(predictor)` scores one model on them, and
-`eval`, `parity`, `export`'s accuracy loop, training's validation and `bench` all use it.
+int64, geometry (B, 3) float32) -> (B, 12) float32` (geometry: each crop's
+`runtime.geometry.crop_geometry`, which only models trained with `--crop-geometry` read). So PyTorch
+(`torch_predictor`), ONNX Runtime and OpenVINO sessions (`runtime.session.open_session(...).infer`),
+fp32 or int8, are scored by the same code: `evaluation_set(...)` cuts the crops once,
+`.evaluate(predictor)` scores one model on them, and `eval`, `parity`, `export`'s accuracy loop,
+training's validation and `bench` all use it.
 Units: metres in, millimetres in the printed tables.
 """
 
@@ -20,10 +22,10 @@ import numpy as np
 
 from runtime import metrics
 from runtime.errors import PoselectrError
-from runtime.geometry import decode_pose
+from runtime.geometry import crop_geometry, decode_pose
 from runtime.metadata import ObjectInfo
 
-Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -139,11 +141,19 @@ def torch_predictor(model) -> Predictor:
 
     model.eval()
 
-    def run(images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+    def run(images: np.ndarray, obj_index: np.ndarray, geometry: np.ndarray | None = None) -> np.ndarray:
+        geo = None if geometry is None else torch.from_numpy(np.asarray(geometry, np.float32))
         with torch.inference_mode():
-            return model(torch.from_numpy(images), torch.from_numpy(obj_index)).float().numpy()
+            return model(torch.from_numpy(images), torch.from_numpy(obj_index), geo).float().numpy()
 
     return run
+
+
+def batch_crop_geometry(batch: dict):
+    """(B, 3) float32 torch tensor: `runtime.geometry.crop_geometry` of a batch's `K` and `box`."""
+    import torch
+
+    return torch.from_numpy(crop_geometry(_np(batch["K"]), _np(batch["box"])))
 
 
 def iterate(dataset, batch_size: int = 64, limit: int = 0) -> Iterator[dict]:
@@ -168,7 +178,8 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
     """
     records: list[PoseRecord] = []
     for b in batches:
-        out = predictor(_np(b["image"]).astype(np.float32), _np(b["obj_index"]).astype(np.int64))
+        out = predictor(_np(b["image"]).astype(np.float32), _np(b["obj_index"]).astype(np.int64),
+                        crop_geometry(_np(b["K"]), _np(b["box"])))
         R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation)
         for i in range(len(R)):
             records.append(PoseRecord(

@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, Sampler
 from poselectr.checkpoint import atomic_write_bytes, load_checkpoint, save_checkpoint
 from poselectr.config import DEFAULT_FREEZE, Config
 from poselectr.ema import WeightAverage
-from poselectr.evaluate import EvaluationSet, torch_predictor
+from poselectr.evaluate import EvaluationSet, batch_crop_geometry, torch_predictor
 from poselectr.losses import CoordinateLoss, point_matching_loss, pose_loss, stack_symmetries
 from poselectr.models import build_model
 from poselectr.models.coord_head import CoordinateHead, without_coordinate_head
@@ -252,11 +252,12 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             images = batch["image"]
             if tc.channels_last:
                 images = images.contiguous(memory_format=torch.channels_last)
+            geometry = batch_crop_geometry(batch) if cfg.model.crop_geometry else None
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
                 if coord_fn is None:
-                    pred = ddp_model(images, batch["obj_index"])
+                    pred = ddp_model(images, batch["obj_index"], geometry)
                 else:
-                    pred, dense = ddp_model(images, batch["obj_index"], with_coords=True)
+                    pred, dense = ddp_model(images, batch["obj_index"], geometry, with_coords=True)
             if loss_fn is None:
                 loss, parts = pose_loss(pred.float(), batch["target"].float(),
                                         tc.loss.eta_rotation, tc.loss.eta_translation)

@@ -14,8 +14,8 @@ from poselectr.checkpoint import load_checkpoint
 from poselectr.config import Config
 from poselectr.models.coord_head import PREFIX as COORD_PREFIX
 from poselectr.models.coord_head import without_coordinate_head
+from poselectr.models.head import GEOMETRY_PREFIX, resample_node_weights
 from poselectr.models.head import NODE_WEIGHT_KEY as HEAD_NODE_WEIGHT
-from poselectr.models.head import resample_node_weights
 from poselectr.models.poselectr import FINE_PREFIX
 from runtime.errors import PoselectrError
 
@@ -30,7 +30,8 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
     model of other objects (the built-ins' edge model for LM-O, say) gives every tensor but the
     per-object output layer, which keeps its fresh identity-pose initialisation. And a model
     without `fine_features` may start one with it: the branch starts at zero, so the new model
-    computes exactly the old one's poses until it trains. And a model of another input size
+    computes exactly the old one's poses until it trains; so may a model without the
+    `crop_geometry` input start one with it (the same reason). And a model of another input size
     (`--input-size`) takes every tensor: only the head's first layer depends on the node grid,
     and it is resampled to the new grid (`_regrid_state` here).
 
@@ -45,9 +46,12 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
     theirs = ck["config_obj"].model
     # a model without the fine-features branch starts one with it: the branch starts at zero
     grown = cfg.model.fine_features and not theirs.fine_features
+    # and one without the crop-geometry input starts one with it: its weights start at zero too
+    grown_geometry = cfg.model.crop_geometry and not theirs.crop_geometry
     if replace(theirs, num_objects=cfg.model.num_objects, fine_features=cfg.model.fine_features,
-               input_size=cfg.model.input_size) != cfg.model \
-            or (theirs.fine_features and not cfg.model.fine_features):
+               input_size=cfg.model.input_size, crop_geometry=cfg.model.crop_geometry) != cfg.model \
+            or (theirs.fine_features and not cfg.model.fine_features) \
+            or (theirs.crop_geometry and not cfg.model.crop_geometry):
         raise PoselectrError(f"--init {path}: that checkpoint is a different model "
                              f"({ck['config_obj'].preset}/{ck['config_obj'].variant}); pass the same "
                              "--preset/--variant/--backbone it was trained with")
@@ -60,7 +64,8 @@ def init_from_checkpoint(model, cfg: Config, path: str | Path) -> list[str]:
                  theirs.grid_size(), cfg.model.grid_size(), cfg.model.grid_size())
     if theirs.num_objects == cfg.model.num_objects:
         missing, unexpected = model.load_state_dict(state, strict=False)
-        if unexpected or any(not (k.startswith(COORD_PREFIX) or (grown and k.startswith(FINE_PREFIX)))
+        if unexpected or any(not (k.startswith(COORD_PREFIX) or (grown and k.startswith(FINE_PREFIX))
+                                  or (grown_geometry and k.startswith(GEOMETRY_PREFIX)))
                              for k in missing):
             raise PoselectrError(f"--init {path}: weights do not fit this model (missing {missing[:4]}, "
                                  f"unexpected {unexpected[:4]})")

@@ -1,7 +1,8 @@
 """`python -m runtime.batch_infer`: run an exported model over saved crops, outputs to a file.
 
 The smallest torch-free entry point to the deployed session: it reads preprocessed crops from an
-.npz file (``images`` (N, 3, S, S) float32, ``obj_index`` (N,) int64), runs them through
+.npz file (``images`` (N, 3, S, S) float32, ``obj_index`` (N,) int64, and ``geometry`` (N, 3)
+float32 for a model that reads the crops' geometry), runs them through
 `runtime.session.PoseSession` in batches, and writes ``outputs`` (N, 12) float32 to another .npz.
 The cross-platform parity check runs it under an emulated aarch64 interpreter on crops the host
 cut, so the two platforms' kernels see exactly the same numbers and nothing else differs.
@@ -29,11 +30,13 @@ def infer_file(model: Path, inputs: Path, out: Path, threads: int = 1, batch: in
     try:
         data = np.load(inputs)
         images, obj_index = data["images"], data["obj_index"]
+        geometry = data["geometry"] if "geometry" in data.files else None
     except (OSError, KeyError, ValueError) as e:
         raise PoselectrError(f"{inputs}: expected an .npz with images and obj_index ({e})") from e
     sess = PoseSession(model, threads=threads)
     t0 = time.perf_counter()
-    outputs = [sess.infer(images[i:i + batch], obj_index[i:i + batch]) for i in range(0, len(images), batch)]
+    outputs = [sess.infer(images[i:i + batch], obj_index[i:i + batch],
+                          None if geometry is None else geometry[i:i + batch]) for i in range(0, len(images), batch)]
     seconds = time.perf_counter() - t0
     result = np.concatenate(outputs) if outputs else np.zeros((0, 12), np.float32)
     tmp = out.with_name(out.name + ".tmp.npz")

@@ -225,6 +225,27 @@ def project_points(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarr
     return uvw[:, :2] / uvw[:, 2:3]
 
 
+def crop_geometry(K: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Where a crop sits in its frame, for models that read it (`ModelConfig.crop_geometry`).
+
+    A crop alone hides its place in the frame, and off the optical axis perspective stretches
+    the object radially by up to 1/cos of the ray's angle (10% at 25 deg): the same crop is a
+    nearer or a farther object depending on where it was cut. CLIFF (Li et al., ECCV 2022) feeds
+    the box's place and scale to the regressor for this reason.
+
+    Args:
+        K: (..., 3, 3) camera matrices [px].
+        box: (..., 3) square crop boxes (cx, cy, size) [px].
+
+    Returns:
+        (..., 3) float32: the ray through the box centre as (x/z, y/z), and size / f (unitless).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    return np.stack([(box[..., 0] - K[..., 0, 2]) / K[..., 0, 0], (box[..., 1] - K[..., 1, 2]) / K[..., 1, 1],
+                     box[..., 2] / focal(K)], axis=-1).astype(np.float32)
+
+
 def square_box(x: float, y: float, w: float, h: float, scale: float = 1.0) -> np.ndarray:
     """Square crop box (cx, cy, size) [px] around an axis-aligned box (x, y, w, h) [px]."""
     return np.array([x + 0.5 * w, y + 0.5 * h, max(w, h) * scale], dtype=np.float64)

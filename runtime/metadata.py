@@ -8,6 +8,8 @@ config and the calibration set's hash. One JSON document under the key ``poselec
 Model I/O, fixed by schema version 1:
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
             ``obj_index`` (B,) int64, index into `objects` (not the BOP object id)
+            ``crop_geometry`` (B, 3) float32, only where `crop_geometry` is true: each crop's
+                          `runtime.geometry.crop_geometry` (its ray and size / f)
     outputs ``pose``      (B, 12) float32: 9 rotation entries row-major, 3 translation codes
 """
 
@@ -23,6 +25,7 @@ METADATA_KEY = "poselectr"
 SCHEMA_VERSION = 1
 INPUT_IMAGE = "image"
 INPUT_OBJECT = "obj_index"
+INPUT_GEOMETRY = "crop_geometry"
 OUTPUT_POSE = "pose"
 
 
@@ -92,6 +95,8 @@ class ModelMetadata:
     variant: str = "full"
     model_config: dict[str, Any] = field(default_factory=dict)
     calibration_hash: str = ""
+    # the graph takes a third input, INPUT_GEOMETRY (a model trained with `--crop-geometry`)
+    crop_geometry: bool = False
     version: str = ""
     schema_version: int = SCHEMA_VERSION
 

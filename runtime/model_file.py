@@ -150,6 +150,8 @@ def _metadata_problems(meta: ModelMetadata) -> list[str]:
         problems.append(f"std must be positive, got {meta.std!r}")
     if not (isinstance(meta.crop_scale, (int, float)) and meta.crop_scale > 0):
         problems.append(f"crop_scale must be positive, got {meta.crop_scale!r}")
+    if not isinstance(meta.crop_geometry, bool):
+        problems.append(f"crop_geometry must be true or false, got {meta.crop_geometry!r}")
     if not meta.objects:
         problems.append("no objects")
     for o in meta.objects:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import first_line
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE
+from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE
 from runtime.model_file import parse_metadata
 from runtime.session import ModelLoadError, PoseSession
 
@@ -56,10 +56,11 @@ class OpenVinoSession(PoseSession):
         self.metadata = parse_metadata(self.path, props)
         self.input_size = self.metadata.input_size
         names = {n for i in model.inputs for n in i.get_names()}
-        missing = [n for n in (INPUT_IMAGE, INPUT_OBJECT) if n not in names]
-        if missing or not any(OUTPUT_POSE in o.get_names() for o in model.outputs):
-            raise ModelLoadError(f"{self.path}: a poselectr model takes '{INPUT_IMAGE}' and '{INPUT_OBJECT}' "
-                                 f"and returns '{OUTPUT_POSE}' (inputs: {sorted(names)})")
+        wanted = (INPUT_IMAGE, INPUT_OBJECT) + ((INPUT_GEOMETRY,) if self.metadata.crop_geometry else ())
+        missing = [n for n in wanted if n not in names]
+        if missing or set(names) - set(wanted) or not any(OUTPUT_POSE in o.get_names() for o in model.outputs):
+            raise ModelLoadError(f"{self.path}: this poselectr model takes {', '.join(map(repr, wanted))} "
+                                 f"and returns '{OUTPUT_POSE}' (inputs: {sorted(names)}); re-export it")
         batch = model.input(INPUT_IMAGE).get_partial_shape()[0]
         self.batch_size = batch.get_length() if batch.is_static else None
         self._core = core
@@ -80,7 +81,10 @@ class OpenVinoSession(PoseSession):
             if batch is not None:
                 model = model.clone()
                 S = self.input_size
-                model.reshape({INPUT_IMAGE: [batch, 3, S, S], INPUT_OBJECT: [batch]})
+                shapes = {INPUT_IMAGE: [batch, 3, S, S], INPUT_OBJECT: [batch]}
+                if self.metadata.crop_geometry:
+                    shapes[INPUT_GEOMETRY] = [batch, 3]
+                model.reshape(shapes)
             try:
                 compiled = self._core.compile_model(model, "CPU", self._config)
             except Exception as e:
@@ -89,14 +93,14 @@ class OpenVinoSession(PoseSession):
             self._requests[batch] = (compiled.create_infer_request(), compiled.output(OUTPUT_POSE))
         return self._requests[batch]
 
-    def _run(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+    def _run(self, images: np.ndarray, obj_index: np.ndarray, geometry: np.ndarray | None = None) -> np.ndarray:
         B = images.shape[0]
         key = None
         if self.batch_size is None and (B in self._requests  # the live loop: one lookup per frame
                                         or sum(k is not None for k in self._requests) < STATIC_BATCHES):
             key = B
         request, output = self._request_for(key)
-        result = request.infer({INPUT_IMAGE: images, INPUT_OBJECT: obj_index})
+        result = request.infer(self._feeds(images, obj_index, geometry))
         pose = np.asarray(result[output])
         if pose.shape != (images.shape[0], 12):
             raise ModelLoadError(f"{self.path}: output '{OUTPUT_POSE}' has shape {pose.shape} for a batch of "

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from runtime.errors import PoselectrError
+from runtime.geometry import crop_geometry
 from runtime.intrinsics import CameraIntrinsics
 from runtime.postprocess import Detection, Pose, decode_outputs
 from runtime.preprocess import Preprocessor
@@ -189,7 +190,8 @@ class PosePipeline:
                 squares = np.repeat(squares, len(dets), axis=0)
             index = np.array([self.metadata.object_index(int(d.obj_id)) for d in dets], np.int64)
         t1 = time.perf_counter()
-        outputs = self.session.infer(batch, index) if dets else np.zeros((0, 12), np.float32)
+        outputs = (self.session.infer(batch, index, crop_geometry(K, squares) if self.metadata.crop_geometry else None)
+                   if dets else np.zeros((0, 12), np.float32))
         t2 = time.perf_counter()
         poses = decode_outputs(outputs, dets, squares, K, self.metadata) if dets else []
         t3 = time.perf_counter()

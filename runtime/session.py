@@ -15,7 +15,7 @@ import numpy as np
 import onnxruntime as ort
 
 from runtime.errors import PoselectrError, first_line
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, MetadataError, ModelMetadata
+from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, MetadataError, ModelMetadata
 from runtime.model_file import parse_metadata
 
 OPTIMIZATION_LEVELS = {
@@ -154,6 +154,11 @@ class PoseSession:
         inputs = {i.name: i for i in self._session.get_inputs()}
         outputs = {o.name: o for o in self._session.get_outputs()}
         expected_in = {INPUT_IMAGE: "tensor(float)", INPUT_OBJECT: "tensor(int64)"}
+        if self.metadata.crop_geometry:
+            expected_in[INPUT_GEOMETRY] = "tensor(float)"
+        elif INPUT_GEOMETRY in inputs:
+            raise MetadataError(f"{self.path}: the graph takes '{INPUT_GEOMETRY}' but its metadata does not "
+                                "say crop_geometry; the metadata does not belong to this graph, re-export the model")
         for name, dtype in expected_in.items():
             if name not in inputs:
                 raise ModelLoadError(
@@ -199,12 +204,14 @@ class PoseSession:
 
     # --- running ----------------------------------------------------------------------------
 
-    def infer(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
+    def infer(self, images: np.ndarray, obj_index: np.ndarray, geometry: np.ndarray | None = None) -> np.ndarray:
         """Run the model.
 
         Args:
             images: (B, 3, S, S) preprocessed crops, float32 (see `runtime.preprocess`).
             obj_index: (B,) int64 index of each crop's object in `metadata.objects`.
+            geometry: (B, 3) `runtime.geometry.crop_geometry` of each crop's box; required by a
+                model with `metadata.crop_geometry`, ignored by the others.
 
         Returns:
             (B, 12) float32 raw outputs: 9 rotation entries (row-major), 3 translation codes.
@@ -227,35 +234,58 @@ class PoseSession:
         if obj_index.size and (obj_index.min() < 0 or obj_index.max() >= n):
             raise PoselectrError(f"obj_index values must lie in [0, {n}), got {obj_index.tolist()}")
         B = images.shape[0]
+        geometry = self._check_geometry(geometry, B)
         if B == 0:
             return np.zeros((0, 12), dtype=np.float32)
         images = np.ascontiguousarray(images)
         obj_index = obj_index.astype(np.int64, copy=False)
         b = self.batch_size
         if b is None or b == B:
-            return self._run(images, obj_index)
+            return self._run(images, obj_index, geometry)
         # a graph exported with a fixed batch: run in chunks, padding the last one by repetition
         out = []
         for start in range(0, B, b):
             img, idx = images[start : start + b], obj_index[start : start + b]
+            geo = None if geometry is None else geometry[start : start + b]
             k = img.shape[0]
             if k < b:
                 pad = np.arange(b - k) % k
                 img = np.concatenate([img, img[pad]])
                 idx = np.concatenate([idx, idx[pad]])
-            out.append(self._run(img, idx)[:k])
+                geo = None if geo is None else np.concatenate([geo, geo[pad]])
+            out.append(self._run(img, idx, geo)[:k])
         return np.concatenate(out)
+
+    def _check_geometry(self, geometry, B: int) -> np.ndarray | None:
+        """The (B, 3) float32 crop geometry the graph takes, or None for a graph without it."""
+        if not self.metadata.crop_geometry:
+            return None
+        if geometry is None:
+            raise PoselectrError(f"{self.path} reads each crop's place in the frame: pass "
+                                 "geometry=runtime.geometry.crop_geometry(K, boxes) with the crops")
+        geometry = np.asarray(geometry)
+        if geometry.shape != (B, 3) or geometry.dtype.kind != "f" or not np.all(np.isfinite(geometry)):
+            raise PoselectrError(f"geometry must be ({B}, 3) finite floats, one row per crop "
+                                 f"(runtime.geometry.crop_geometry), got shape {geometry.shape} {geometry.dtype}")
+        return np.ascontiguousarray(geometry, dtype=np.float32)
 
     def warmup(self, runs: int = 2) -> None:
         """Run the model on zeros so that the first real frame's latency is not the arena's
         first allocation and the kernels' first dispatch."""
         b = self.batch_size or 1
         x = np.zeros((b, 3, self.input_size, self.input_size), np.float32)
+        geo = np.zeros((b, 3), np.float32) if self.metadata.crop_geometry else None
         for _ in range(runs):
-            self._run(x, np.zeros(b, np.int64))
+            self._run(x, np.zeros(b, np.int64), geo)
 
-    def _run(self, images: np.ndarray, obj_index: np.ndarray) -> np.ndarray:
-        (pose,) = self._session.run([OUTPUT_POSE], {INPUT_IMAGE: images, INPUT_OBJECT: obj_index})
+    def _feeds(self, images: np.ndarray, obj_index: np.ndarray, geometry: np.ndarray | None) -> dict:
+        feeds = {INPUT_IMAGE: images, INPUT_OBJECT: obj_index}
+        if geometry is not None:
+            feeds[INPUT_GEOMETRY] = geometry
+        return feeds
+
+    def _run(self, images: np.ndarray, obj_index: np.ndarray, geometry: np.ndarray | None = None) -> np.ndarray:
+        (pose,) = self._session.run([OUTPUT_POSE], self._feeds(images, obj_index, geometry))
         pose = np.asarray(pose)
         if pose.shape != (images.shape[0], 12):
             raise ModelLoadError(

@@ -353,7 +353,7 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "openvino-dynamic-batch-1",
         "runtime/openvino_session.py",
-        "                model.reshape({INPUT_IMAGE: [batch, 3, S, S], INPUT_OBJECT: [batch]})",
+        "                model.reshape(shapes)",
         "                pass",
         ["tests/runtime/test_openvino_session.py::test_a_dynamic_batch_file_runs_compiled_at_fixed_batch_sizes"],
         "a dynamic-batch file runs on dynamic-shape compiles, 0.55 ms a call slower at batch 1",
@@ -367,6 +367,41 @@ MUTANTS: list[Mutant] = [
          "test_fine_features_start_as_the_model_without_them_and_then_read_the_stride_8_map",
          "tests/export/test_export_onnx.py::test_a_model_with_fine_features_exports_and_matches_torch"],
         "--fine-features builds the branch but the grid never adds it",
+    ),
+    Mutant(
+        "crop-geometry-zero-in-training",
+        "poselectr/train.py",
+        "            geometry = batch_crop_geometry(batch) if cfg.model.crop_geometry else None",
+        "            geometry = torch.zeros(len(images), 3) if cfg.model.crop_geometry else None",
+        ["tests/poselectr/test_train.py::"
+         "test_crop_geometry_grows_from_zero_trains_on_the_crops_geometry_and_is_evaluated_with_it"],
+        "--crop-geometry trains on a constant instead of each crop's place in the frame",
+    ),
+    Mutant(
+        "crop-geometry-ignored-by-the-head",
+        "poselectr/models/head.py",
+        "            h = h + self.geometry(geometry.to(h.dtype).reshape(b, 3) * GEOMETRY_SCALE)",
+        "            h = h + 0 * self.geometry(geometry.to(h.dtype).reshape(b, 3) * GEOMETRY_SCALE)",
+        ["tests/poselectr/models/test_poselectr_model.py::"
+         "test_crop_geometry_starts_as_the_model_without_it_and_then_reads_where_the_crop_sits"],
+        "the head builds the geometry input but its output never depends on it",
+    ),
+    Mutant(
+        "crop-geometry-zero-in-evaluation",
+        "poselectr/evaluate.py",
+        "                        crop_geometry(_np(b[\"K\"]), _np(b[\"box\"])))",
+        "                        np.zeros((len(b[\"K\"]), 3), np.float32))",
+        ["tests/poselectr/test_train.py::"
+         "test_crop_geometry_grows_from_zero_trains_on_the_crops_geometry_and_is_evaluated_with_it"],
+        "evaluation hands a crop-geometry model a constant instead of each crop's geometry",
+    ),
+    Mutant(
+        "crop-geometry-zero-in-the-pipeline",
+        "runtime/pipeline.py",
+        "crop_geometry(K, squares) if self.metadata.crop_geometry else None",
+        "np.zeros((len(squares), 3), np.float32) if self.metadata.crop_geometry else None",
+        ["tests/runtime/test_runtime_pipeline.py::test_a_crop_geometry_model_is_fed_each_crops_ray_and_size"],
+        "the live pipeline feeds a crop-geometry model a constant instead of each crop's geometry",
     ),
     Mutant(
         "eval-misses-ignored",

@@ -50,34 +50,42 @@ def int8_path(fp32: Path) -> Path:
 
 
 def calibration_arrays(calib: Path, meta, split: str, samples: int):
-    """(images (N,3,S,S) float32, obj_index (N,), sha256) from a calibration set or BOP root.
+    """(images (N,3,S,S) float32, obj_index (N,), sha256, geometry (N,3) float32 or None) from a
+    calibration set or BOP root.
 
     BOP crops are made by the runtime's own Preprocessor from the frame and the GT box, so int8
-    ranges are calibrated on exactly what the deployed runtime feeds the model.
+    ranges are calibrated on exactly what the deployed runtime feeds the model; with them comes
+    each crop's `runtime.geometry.crop_geometry`, for a model that reads it (`meta.crop_geometry`).
     """
     from export.calib_set import calibration_hash, load_calibration_set
     from runtime.errors import PoselectrError
 
     if (calib / "meta.json").is_file():
+        if meta.crop_geometry:
+            raise PoselectrError(f"--calib {calib}: this model reads each crop's place in the frame "
+                                 "(--crop-geometry), which a calibration set folder does not store; "
+                                 "calibrate it from a BOP root (--calib ROOT)")
         cs = load_calibration_set(calib, meta.input_size, expected_mean=meta.mean,
                                   expected_std=meta.std, expected_colour=meta.colour)
         n = min(samples, len(cs)) if samples else len(cs)
         return (cs.images[:n].astype("float32"), cs.obj_index[:n].astype("int64"),
-                cs.sha256 if n == len(cs) else calibration_hash(cs.images[:n], cs.obj_index[:n]))
+                cs.sha256 if n == len(cs) else calibration_hash(cs.images[:n], cs.obj_index[:n]), None)
     if (calib / "models" / "models_info.json").is_file():
-        images, idx = runtime_crops(calib, split, meta, samples)
-        return images, idx, calibration_hash(images, idx)
+        images, idx, geometry = runtime_crops(calib, split, meta, samples)
+        return images, idx, calibration_hash(images, idx), geometry if meta.crop_geometry else None
     raise PoselectrError(f"--calib {calib} is neither a calibration set (meta.json) nor a BOP "
                          "dataset root (models/models_info.json)")
 
 
 def runtime_crops(root: Path, split: str, meta, samples: int, seed: int = 0):
-    """Crops of a BOP split made by runtime.preprocess (the deployed code path)."""
+    """(images (N,3,S,S) float32, obj_index (N,) int64, geometry (N,3) float32): crops of a BOP
+    split made by runtime.preprocess (the deployed code path), and their crop geometry."""
     import cv2
     import numpy as np
 
     from poselectr.data.bop import BopReader
     from runtime.errors import PoselectrError
+    from runtime.geometry import crop_geometry
     from runtime.preprocess import Preprocessor
 
     reader = BopReader(root)
@@ -88,14 +96,16 @@ def runtime_crops(root: Path, split: str, meta, samples: int, seed: int = 0):
     n = min(samples, len(inst)) if samples else len(inst)
     pick = np.random.default_rng(seed).choice(len(inst), size=n, replace=False)
     pre = Preprocessor(meta, None, undistort=False)
-    images, idx = [], []
+    images, idx, geometry = [], [], []
     for k in sorted(pick):
         it = inst[k]
         frame = cv2.imread(str(it.rgb_path), cv2.IMREAD_COLOR)
-        batch, _ = pre.crop_boxes(pre.prepare_frame(frame), [tuple(float(v) for v in it.bbox_visib)])
+        batch, squares = pre.crop_boxes(pre.prepare_frame(frame), [tuple(float(v) for v in it.bbox_visib)])
         images.append(batch[0])
         idx.append(meta.object_index(it.obj_id))
-    return np.stack(images).astype(np.float32), np.array(idx, dtype=np.int64)
+        geometry.append(crop_geometry(it.K, squares[0]))
+    return (np.stack(images).astype(np.float32), np.array(idx, dtype=np.int64),
+            np.stack(geometry).astype(np.float32))
 
 
 def with_outlines(objects: tuple, root: Path) -> tuple:
@@ -178,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
              if args.calib is not None else None)
     info = export_onnx(model, meta, args.out, opset=args.opset, dynamic_batch=args.dynamic_batch,
-                       sparsemax=args.sparsemax, probe=calib[:2] if calib else None)
+                       sparsemax=args.sparsemax, probe=(calib[0], calib[1], calib[3]) if calib else None)
     report = {"fp32": {**asdict(info), "path": str(info.path),
                        "bytes": args.out.stat().st_size}}
     print(f"fp32: {args.out} ({report['fp32']['bytes'] / 1e6:.2f} MB, opset {info.opset}, "
@@ -188,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"sparsemax: fixed point, steps per attention layer {info.sparsemax_steps} "
               f"(counted on {'the --calib crops' if calib else 'random crops'} + margin)")
     if args.int8:
-        images, idx, digest = calib
+        images, idx, digest, geometry = calib
         # Stamp the calibration hash into the fp32 model too: both files name the same set.
         import onnx
 
@@ -209,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
             budget = args.max_drift_mm if by_drift else args.max_add_drop
             aa = quantize_with_accuracy_control(args.out, out8, images, idx, evaluate, budget,
                                                 args.calib_method, reduce_range=args.reduce_range,
-                                                weights=args.int8_weights)
+                                                weights=args.int8_weights, geometry=geometry)
             res = aa.result
             report["accuracy_aware"] = {"budget": "drift_mm" if by_drift else "add_points",
                                         "fp32_score": aa.fp32_accuracy,
@@ -225,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
             from export.quantize import quantize_int8
 
             res = quantize_int8(args.out, out8, images, idx, args.calib_method, reduce_range=args.reduce_range,
-                                weights=args.int8_weights)
+                                weights=args.int8_weights, geometry=geometry)
         report["int8"] = {"path": str(out8), "bytes": out8.stat().st_size, "method": res.method,
                           "calibration_samples": len(images), "calibration_hash": digest,
                           "reduce_range": args.reduce_range, "weights": args.int8_weights,

@@ -71,6 +71,10 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
         sess = open_session(path, backend, threads=threads)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
+        if sess.metadata.crop_geometry != cfg.model.crop_geometry:
+            raise PoselectrError(f"{path} {'reads' if sess.metadata.crop_geometry else 'does not read'} the crop "
+                                 f"geometry and {checkpoint} {'does' if cfg.model.crop_geometry else 'does not'}; "
+                                 "re-export it from the checkpoint")
         if sess.metadata.rotation != cfg.model.rotation:
             raise PoselectrError(f"{path} decodes {sess.metadata.rotation} rotations but {checkpoint} "
                                  f"predicts {cfg.model.rotation} ones; re-export it from the checkpoint")
@@ -100,6 +104,7 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
     from export.parity import run_parity
     from poselectr.evaluate import evaluation_set
     from runtime.errors import PoselectrError
+    from runtime.geometry import crop_geometry
     from runtime.session import PoseSession
 
     if not models:
@@ -119,7 +124,9 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
         batches = list(crops.batches(batch_size, limit=TARGET_FP32_CROPS if fp32 else 0))
         images = np.concatenate([b["image"] for b in batches])
         obj_index = np.concatenate([b["obj_index"] for b in batches])
-        outputs, facts = emulated_outputs(path, images, obj_index, target)
+        geometry = crop_geometry(np.concatenate([b["K"] for b in batches]), np.concatenate([b["box"] for b in batches]))
+        outputs, facts = emulated_outputs(path, images, obj_index, target,
+                                          geometry=geometry if meta.crop_geometry else None)
         report["machines"]["target"], report["onnxruntime"]["target"] = facts["machine"], facts["onnxruntime"]
         report["emulated_seconds"][label] = facts["seconds"]
         backends = {f"{host}:{label}": sess.infer, f"{target}:{label}": ReplayPredictor(images, outputs)}

@@ -11,18 +11,28 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from runtime.errors import PoselectrError
+
 # the state-dict key of the one layer that depends on the node grid (it reads the flattened nodes)
 NODE_WEIGHT_KEY = "head.mlp.0.weight"
+GEOMETRY_PREFIX = "head.geometry."  # state-dict keys of the crop-geometry input
+# `runtime.geometry.crop_geometry` is of order 0.1-0.5 in LINEMOD-like frames; this brings it to
+# order 1, so that its zero-initialised weights move at the pace of the rest under Adam
+GEOMETRY_SCALE = 4.0
 
 
 class PoseHead(nn.Module):
-    """(B, N, D) node features + (B,) object indices -> (B, 12) pose outputs.
+    """(B, N, D) node features + (B,) object indices [+ (B, 3) crop geometry] -> (B, 12) pose outputs.
 
     Args:
         num_nodes: N; dim: D; hidden: MLP width; num_objects: objects with their own outputs.
+        crop_geometry: also read `runtime.geometry.crop_geometry` (the crop's ray and scale),
+            added to the first layer's pre-activation through weights that start at zero, so a
+            head grown from one without it (`--init`) starts as exactly that head.
     """
 
-    def __init__(self, *, num_nodes: int, dim: int, hidden: int, num_objects: int) -> None:
+    def __init__(self, *, num_nodes: int, dim: int, hidden: int, num_objects: int,
+                 crop_geometry: bool = False) -> None:
         super().__init__()
         self.num_objects = num_objects
         self.norm = nn.LayerNorm(dim)
@@ -36,10 +46,21 @@ class PoseHead(nn.Module):
         with torch.no_grad():
             self.out.bias.copy_(bias)
         nn.init.normal_(self.out.weight, std=1e-3)
+        self.geometry: nn.Linear | None = None
+        if crop_geometry:
+            self.geometry = nn.Linear(3, hidden, bias=False)
+            nn.init.zeros_(self.geometry.weight)
 
-    def forward(self, x: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor,
+                geometry: torch.Tensor | None = None) -> torch.Tensor:
         b = x.shape[0]
-        y = self.out(self.mlp(self.norm(x).reshape(b, -1))).reshape(b, self.num_objects, 12)
+        h = self.mlp[0](self.norm(x).reshape(b, -1))
+        if self.geometry is not None:
+            if geometry is None:
+                raise PoselectrError("this model reads the crop's geometry (ModelConfig.crop_geometry): "
+                                     "pass runtime.geometry.crop_geometry(K, box) for each crop")
+            h = h + self.geometry(geometry.to(h.dtype).reshape(b, 3) * GEOMETRY_SCALE)
+        y = self.out(self.mlp[1:](h)).reshape(b, self.num_objects, 12)
         idx = obj_index.reshape(b, 1, 1).expand(b, 1, 12)
         return torch.gather(y, 1, idx).reshape(b, 12)
 

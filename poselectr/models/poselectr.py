@@ -49,11 +49,15 @@ class PoseLecTr(nn.Module):
         # training-only (`poselectr.models.coord_head`): attached by the trainer, never exported
         self.coord_head: nn.Module | None = None
 
-    def forward(self, image: torch.Tensor, obj_index: torch.Tensor, with_coords: bool = False):
+    def forward(self, image: torch.Tensor, obj_index: torch.Tensor, geometry: torch.Tensor | None = None,
+                with_coords: bool = False):
         """(B, 12) pose outputs; with `with_coords` (training, with a coordinate head attached)
-        also the head's (B, 4, 2h, 2w) dense outputs, from the same forward pass."""
+        also the head's (B, 4, 2h, 2w) dense outputs, from the same forward pass.
+
+        `geometry`: (B, 3) `runtime.geometry.crop_geometry` of each crop; required by a model built
+        with `crop_geometry`, ignored by one without."""
         grid = self.grid(image)
-        pose = self.head(self.nodes(grid), obj_index)
+        pose = self.head(self.nodes(grid), obj_index, geometry)
         if not with_coords:
             return pose
         if self.coord_head is None:
@@ -120,7 +124,7 @@ def build_model(cfg: ModelConfig) -> PoseLecTr:
         for _ in range(cfg.graph_layers)
     ]
     head = PoseHead(num_nodes=side * side, dim=cfg.dim, hidden=cfg.head_hidden,
-                    num_objects=cfg.num_objects)
+                    num_objects=cfg.num_objects, crop_geometry=cfg.crop_geometry)
     return PoseLecTr(backbone=backbone, dim=cfg.dim, grid=cfg.grid_size(before_distill=True),
                      stages=nn.ModuleList(stages), graph=nn.ModuleList(graph), head=head,
                      input_size=cfg.input_size, fine_features=cfg.fine_features)

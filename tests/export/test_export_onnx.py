@@ -276,3 +276,45 @@ def test_portable_weights_are_uint8_for_gemm_layers_and_int8_for_depthwise(expor
             assert q.min() < 32 and q.max() > 223
     with pytest.raises(PoselectrError, match="portable or s8"):
         quantize_int8(path, tmp_path / "x.onnx", imgs, np.zeros(8, np.int64), weights="u4")
+
+
+def test_a_crop_geometry_model_exports_a_third_input_and_quantizes_with_the_crops_geometry(tmp_path):
+    from dataclasses import replace
+
+    from runtime.session import PoseSession
+
+    cfg = make_config("edge", input_size=64, dim=32, heads=2, head_hidden=32, num_objects=2, crop_geometry=True)
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    with torch.no_grad():
+        model.head.geometry.weight.normal_(0, 0.5)  # not the zero start: the input must count
+        model.head.out.weight.normal_(0, 0.5)
+    _, plain_meta = _tiny()
+    meta = replace(plain_meta, crop_geometry=True)
+    with pytest.raises(PoselectrError, match="crop_geometry=False"):
+        export_onnx(model, plain_meta, tmp_path / "wrong.onnx")
+    path = tmp_path / "geo.onnx"
+    export_onnx(model, meta, path)
+    gen = torch.Generator().manual_seed(1)
+    x, idx = torch.randn(3, 3, 64, 64, generator=gen), torch.tensor([0, 1, 1])
+    geo = torch.tensor([[0.3, -0.2, 0.1], [-0.1, 0.0, 0.3], [0.0, 0.35, 0.2]])
+    sess = PoseSession(path)
+    assert sess.metadata.crop_geometry
+    out = sess.infer(x.numpy(), idx.numpy(), geo.numpy())
+    with torch.no_grad():
+        ref = model(x, idx, geo).numpy()
+        moved = model(x, idx, geo.flip(0)).numpy()
+    assert np.abs(out - ref).max() < 1e-4
+    assert np.abs(sess.infer(x.numpy(), idx.numpy(), geo.flip(0).numpy()) - moved).max() < 1e-4
+    assert np.abs(moved - ref).max() > 1e-2  # the graph reads the geometry
+    # int8: calibrated with the crops' geometry, which it needs
+    images = torch.randn(24, 3, 64, 64, generator=gen).numpy()
+    obj = np.arange(24) % 2
+    geos = (np.random.default_rng(0).uniform(-0.4, 0.4, (24, 3)) * [1, 1, 0.5] + [0, 0, 0.25]).astype(np.float32)
+    with pytest.raises(PoselectrError, match="reads each crop's geometry"):
+        quantize_int8(path, tmp_path / "geo.int8.onnx", images, obj)
+    quantize_int8(path, tmp_path / "geo.int8.onnx", images, obj, geometry=geos)
+    s8 = PoseSession(tmp_path / "geo.int8.onnx")
+    assert s8.metadata.crop_geometry and s8.metadata.precision == "int8"
+    q = s8.infer(x.numpy(), idx.numpy(), geo.numpy())
+    assert np.abs(q - out).max() < 0.25 * np.abs(moved - ref).max()  # int8 error well under the input's effect

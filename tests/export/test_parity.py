@@ -46,8 +46,8 @@ def test_gates_pass_a_faithful_backend_and_fail_a_drifting_one():
     batch, exact = _batches()
     deeper = exact.copy()
     deeper[:, 11] *= 1.05  # 5% deeper: 25-40 mm, beyond 0.1 d = 10 mm
-    backends = {"pytorch": lambda im, ix: exact, "onnx_fp32": lambda im, ix: exact,
-                "onnx_int8:m.int8.onnx": lambda im, ix: deeper}
+    backends = {"pytorch": lambda im, ix, g: exact, "onnx_fp32": lambda im, ix, g: exact,
+                "onnx_int8:m.int8.onnx": lambda im, ix, g: deeper}
     report = run_parity(backends, lambda: [batch], "site", OBJECTS, POINTS,
                         Gates(max_add_drop=1.0, max_drift_mm=0.01), rotation="allocentric")
     b = report["backends"]
@@ -61,7 +61,7 @@ def test_gates_pass_a_faithful_backend_and_fail_a_drifting_one():
                                "onnx_fp32: mean ADD drift <= 0.01 mm": True,
                                "onnx_int8:m.int8.onnx: accuracy drop <= 1.0 pts": False}
     # the fp32 drift gate bites the fp32 backend too
-    report = run_parity({"pytorch": lambda im, ix: exact, "onnx_fp32": lambda im, ix: deeper},
+    report = run_parity({"pytorch": lambda im, ix, g: exact, "onnx_fp32": lambda im, ix, g: deeper},
                         lambda: [batch], "site", OBJECTS, POINTS, Gates(max_drift_mm=0.01),
                         rotation="allocentric")
     assert not report["passed"]

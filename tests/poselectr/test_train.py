@@ -160,6 +160,42 @@ def test_init_grows_the_fine_features_branch_from_zero_and_refuses_to_drop_it(sm
     assert "different model" in capsys.readouterr().err
 
 
+def test_crop_geometry_grows_from_zero_trains_on_the_crops_geometry_and_is_evaluated_with_it(small_bop, tmp_path,
+                                                                                              capsys):
+    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
+    from runtime.geometry import crop_geometry
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(second), "--epochs", "1", "--crop-geometry",
+                 "--init", str(first / "best.pt"), "--lr", "1e-3"]) == 0
+    model, cfg, ck = model_from_checkpoint(second / "last.pt")
+    assert cfg.model.crop_geometry
+    # the trainer fed each crop's geometry: its weights left zero (a zero input leaves them there)
+    assert model.head.geometry.weight.abs().min() > 0
+    # evaluation hands each crop's geometry to the model
+    m = cfg.model
+    crops = evaluation_set(small_bop, "test", objects_from_checkpoint(ck), m.input_size, m.translation, m.rotation)
+    predictor = torch_predictor(model)
+    (b,) = list(crops.batches(64))[:1]
+    records = crops.predict(predictor)
+    with torch.inference_mode():
+        out = model(torch.from_numpy(b["image"]), torch.from_numpy(b["obj_index"]),
+                    torch.from_numpy(crop_geometry(b["K"], b["box"]))).numpy()
+        blind = model(torch.from_numpy(b["image"]), torch.from_numpy(b["obj_index"]),
+                      torch.zeros(len(out), 3)).numpy()
+    from runtime.geometry import decode_pose
+
+    R, t = decode_pose(out, b["K"], b["box"], m.translation, m.rotation)
+    assert np.allclose([r.t_est for r in records[:len(t)]], t, atol=1e-6)
+    R0, t0 = decode_pose(blind, b["K"], b["box"], m.translation, m.rotation)
+    assert np.abs(t0 - t).max() > 1e-6
+    # a model with the input cannot start one without it: its weights would be lost
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(tmp_path / "x"), "--epochs", "1",
+                 "--init", str(second / "last.pt")]) == 2
+    assert "different model" in capsys.readouterr().err
+
+
 def test_init_from_a_model_of_other_objects_keeps_all_but_the_output_layer(small_bop, tmp_path):
     from dataclasses import replace
 

@@ -6,6 +6,8 @@ They exercise the runtime's machinery (loading, checking, batching, decoding), n
   a known code per object gives back a known pose.
 * ``probe``: rotation from the table, translation codes = per-channel mean of the input crop,
   so a test can see what preprocessing fed the model (colour order, normalization, crop place).
+* ``geometry``: a third input ``crop_geometry`` (B, 3); rotation from the table, translation
+  codes = that input, so a test can see the crop geometry the runtime fed.
 """
 
 from __future__ import annotations
@@ -81,9 +83,25 @@ def build_model(
             helper.make_node("ReduceMean", ["image"], ["means"], axes=[2, 3], keepdims=0),
             helper.make_node("Concat", ["rot", "means"], ["pose"], axis=1),
         ]
+    elif kind == "geometry":
+        inits += [
+            numpy_helper.from_array(np.array([0], np.int64), "s0"),
+            numpy_helper.from_array(np.array([9], np.int64), "s9"),
+        ]
+        nodes += [
+            helper.make_node("Slice", ["rows", "s0", "s9", "one_axis"], ["rot"]),
+            helper.make_node("ReduceMean", ["image"], ["m"], axes=[1, 2, 3], keepdims=0),
+            helper.make_node("Unsqueeze", ["m", "one_axis"], ["m1"]),
+            helper.make_node("Mul", ["m1", "zero"], ["z"]),
+            helper.make_node("Add", ["crop_geometry", "z"], ["code"]),
+            helper.make_node("Concat", ["rot", "code"], ["pose"], axis=1),
+        ]
     else:
         raise ValueError(kind)
-    graph = helper.make_graph(nodes, "poselectr_test", [image, obj], [pose], initializer=inits)
+    inputs = [image, obj]
+    if kind == "geometry":
+        inputs.append(helper.make_tensor_value_info("crop_geometry", TensorProto.FLOAT, [batch, 3]))
+    graph = helper.make_graph(nodes, "poselectr_test", inputs, [pose], initializer=inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     props = dict(extra_props or {})

@@ -138,3 +138,27 @@ def test_run_and_eval_take_the_openvino_backend(exported, tmp_path):
 def test_unknown_backend_is_refused():
     with pytest.raises(PoselectrError, match="unknown backend 'tensorrt'"):
         open_session(ASSETS / "edge.int8.onnx", "tensorrt")
+
+
+def test_openvino_feeds_a_crop_geometry_model_its_third_input_at_every_batch_size(model_factory, helpers):
+    import numpy as np
+
+    table = np.arange(36, dtype=np.float32).reshape(3, 12)
+    path = model_factory(table, helpers.make_metadata(16, (1, 2, 3), crop_geometry=True), kind="geometry")
+    r = _child("""
+s = open_session(path, "openvino", threads=1)
+geo = np.array([[0.1, -0.2, 0.3], [0.0, 0.1, 0.2], [-0.3, 0.2, 0.1]], np.float32)
+idx = np.array([0, 2, 1])
+x = np.zeros((3, 3, 16, 16), np.float32)
+outs = [s.infer(x[:b], idx[:b], geo[:b]) for b in (1, 3, 2)]
+try:
+    s.infer(x, idx); refused = ""
+except Exception as e:
+    refused = str(e)
+print(json.dumps({"codes": [o[:, 9:].tolist() for o in outs], "rot": outs[1][:, :9].tolist(), "refused": refused}))
+""", path=path)
+    np.testing.assert_allclose(r["codes"][1], [[0.1, -0.2, 0.3], [0.0, 0.1, 0.2], [-0.3, 0.2, 0.1]], atol=1e-7)
+    np.testing.assert_allclose(r["codes"][0], r["codes"][1][:1])
+    np.testing.assert_allclose(r["codes"][2], r["codes"][1][:2])
+    np.testing.assert_allclose(r["rot"], table[[0, 2, 1], :9])
+    assert "crop_geometry(K, boxes)" in r["refused"]

@@ -137,3 +137,20 @@ def test_pipeline_refusals(model_factory, helpers):
     pipe = PosePipeline(PoseSession(model_factory(np.zeros((2, 12)), meta)), cam)
     with pytest.raises(PoselectrError, match="aspect ratio"):
         pipe.process(np.zeros((360, 640, 3), np.uint8), [(1, (0, 0, 5, 5))])
+
+
+def test_a_crop_geometry_model_is_fed_each_crops_ray_and_size(model_factory, helpers):
+    from runtime.geometry import crop_geometry, decode_translation
+
+    meta = helpers.make_metadata(32, (4, 8), crop_geometry=True)
+    table = np.hstack([np.tile(np.eye(3).reshape(1, 9), (2, 1)), np.zeros((2, 3))])
+    pipe = PosePipeline(PoseSession(model_factory(table, meta, kind="geometry")), None)
+    K_half = np.diag([0.5, 0.5, 1.0]) @ K  # the camera of these 320x240 frames
+    frame = Frame(image=np.zeros((240, 320, 3), np.uint8), index=0, timestamp=0.0, K=K_half)
+    boxes = [(8, (10.0, 20.0, 40.0, 30.0)), (4, (200.0, 150.0, 60.0, 80.0))]
+    poses = pipe.process(frame, boxes)
+    for pose, (_, box) in zip(poses, boxes):
+        square = square_box(*box, meta.crop_scale)
+        code = crop_geometry(frame.K, square)  # what the graph was fed: it returns it as the codes
+        np.testing.assert_allclose(pose.t, decode_translation(code.astype(np.float64), frame.K, square), atol=1e-6)
+    assert poses[0].t[0] < 0 < poses[1].t[0]  # left and right of the principal point

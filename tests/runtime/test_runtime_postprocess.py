@@ -96,3 +96,18 @@ def test_any_finite_output_gives_a_rotation_or_a_flag(helpers, out):
     R = pose.R
     assert abs(np.linalg.det(R) - 1.0) < 1e-5
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+
+
+def test_crop_geometry_is_the_ray_through_the_box_centre_and_its_size_over_f():
+    from runtime.geometry import crop_geometry
+
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 400.0, 240.0], [0.0, 0.0, 1.0]])
+    boxes = np.array([[320.0, 240.0, 90.0], [820.0, 40.0, 45.0]])
+    g = crop_geometry(K, boxes)
+    assert g.shape == (2, 3) and g.dtype == np.float32
+    # on the optical axis the ray is (0, 0); 500 px right of it at fx 500 is x/z = 1, 200 px up at fy 400 is -0.5
+    np.testing.assert_allclose(g, [[0.0, 0.0, 0.2], [1.0, -0.5, 0.1]], atol=1e-6)
+    # the ray is that of the box centre: a point on it projects back onto the centre
+    u, v, _ = K @ np.array([g[1, 0], g[1, 1], 1.0])
+    np.testing.assert_allclose([u, v], boxes[1, :2], atol=1e-3)
+    assert crop_geometry(np.broadcast_to(K, (2, 3, 3)), boxes).shape == (2, 3)

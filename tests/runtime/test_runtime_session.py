@@ -164,3 +164,34 @@ def test_object_outlines_travel_in_the_metadata(model_factory, helpers, table):
     too_many = replace(meta, objects=(replace(meta.objects[0], outline=((0.0, 0.0, 0.0),) * 65),))
     with pytest.raises(MetadataError, match="outline must be at most 64 finite points"):
         PoseSession(model_factory(table, too_many))
+
+
+def test_a_crop_geometry_model_is_fed_its_third_input_checked_and_chunked(model_factory, helpers, table):
+    meta = helpers.make_metadata(16, (1, 2, 3), crop_geometry=True)
+    geo = np.array([[0.1, -0.2, 0.3], [0.0, 0.1, 0.2], [-0.3, 0.2, 0.1], [0.2, 0.2, 0.25]], np.float32)
+    idx = np.array([0, 2, 1, 1])
+    x = np.zeros((4, 3, 16, 16), np.float32)
+    for batch in ("batch", 1, 3):  # dynamic, and fixed batches run in padded chunks
+        s = PoseSession(model_factory(table, meta, kind="geometry", batch=batch))
+        out = s.infer(x, idx, geo)
+        np.testing.assert_array_equal(out[:, 9:], geo)
+        np.testing.assert_array_equal(out[:, :9], table[idx, :9])
+        s.warmup()
+    with pytest.raises(PoselectrError, match=r"crop_geometry\(K, boxes\)"):
+        s.infer(x, idx)
+    for bad in (geo[:3], geo[:, :2], geo.astype(np.int64), np.where(geo > 0.25, np.nan, geo)):
+        with pytest.raises(PoselectrError, match=r"geometry must be \(4, 3\) finite floats"):
+            s.infer(x, idx, bad)
+    # a model without the input ignores what it is handed
+    plain = PoseSession(model_factory(table, helpers.make_metadata(16, (1, 2, 3))))
+    np.testing.assert_array_equal(plain.infer(x, idx, geo), table[idx])
+
+
+def test_crop_geometry_in_the_metadata_and_the_graph_must_agree(model_factory, helpers, table):
+    with pytest.raises(ModelLoadError, match="has no input 'crop_geometry'"):
+        PoseSession(model_factory(table, helpers.make_metadata(16, (1, 2, 3), crop_geometry=True)))
+    with pytest.raises(MetadataError, match="does not belong to this graph"):
+        PoseSession(model_factory(table, helpers.make_metadata(16, (1, 2, 3)), kind="geometry"))
+    bad = json.loads(helpers.make_metadata(16, (1, 2, 3)).to_json()) | {"crop_geometry": "yes"}
+    with pytest.raises(MetadataError, match="crop_geometry must be true or false"):
+        PoseSession(model_factory(table, metadata_json=json.dumps(bad), kind="geometry"))

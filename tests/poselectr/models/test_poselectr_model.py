@@ -135,3 +135,32 @@ def test_fine_features_start_as_the_model_without_them_and_then_read_the_stride_
     assert fine.fine_proj.weight.grad.abs().sum() > 0
     with pytest.raises(ConfigError, match="fine_features"):
         make_config("edge", backbone="resnet18", fine_features=True)
+
+
+def test_crop_geometry_starts_as_the_model_without_it_and_then_reads_where_the_crop_sits():
+    from poselectr.models.head import GEOMETRY_SCALE
+    from runtime.errors import PoselectrError
+
+    torch.manual_seed(0)
+    plain = build_model(make_config("edge", num_objects=3).model).eval()
+    geo = build_model(make_config("edge", num_objects=3, crop_geometry=True).model).eval()
+    missing, unexpected = geo.load_state_dict(plain.state_dict(), strict=False)
+    assert missing == ["head.geometry.weight"] and not unexpected
+    x, idx = torch.randn(2, 3, 128, 128), torch.tensor([0, 2])
+    g = torch.tensor([[-0.4, 0.3, 0.15], [0.2, -0.1, 0.3]])
+    with torch.no_grad():
+        assert torch.equal(geo(x, idx, g), plain(x, idx))
+        assert torch.equal(plain(x, idx, g), plain(x, idx))  # a model without the input ignores it
+        with pytest.raises(PoselectrError, match="crop_geometry"):
+            geo(x, idx)
+        geo.head.geometry.weight.normal_(0, 0.1)
+        # the input adds W (g * scale) to the head's first pre-activation, per crop
+        nodes = geo.nodes(geo.grid(x))
+        h = geo.head.mlp[0](geo.head.norm(nodes).reshape(2, -1)) + (g * GEOMETRY_SCALE) @ geo.head.geometry.weight.T
+        y = geo.head.out(geo.head.mlp[1:](h)).reshape(2, 3, 12)
+        assert torch.allclose(geo(x, idx, g), y[torch.arange(2), idx], atol=1e-5)
+        # the same crop cut at another place of the frame gives another pose
+        assert (geo(x, idx, g) - geo(x, idx, g.flip(0))).abs().max() > 1e-3
+    geo.train()
+    geo(x, idx, g).sum().backward()
+    assert geo.head.geometry.weight.grad.abs().sum() > 0

@@ -1,0 +1,50 @@
+"""A model trained with --crop-geometry, through export, int8, the runtime's eval and parity."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from poselectr.cli import main
+
+TRAIN = ["train", "--epochs", "1", "--batch-size", "4", "--steps-per-epoch", "3", "--workers", "0",
+         "--threads", "1", "--no-progress", "--val-limit", "8", "--patience", "0"]
+
+
+@pytest.fixture(scope="module")
+def geometry_checkpoint(small_bop, tmp_path_factory):
+    root = tmp_path_factory.mktemp("geo")
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(root / "plain")]) == 0
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(root / "geo"), "--crop-geometry",
+                 "--init", str(root / "plain" / "best.pt"), "--lr", "1e-3"]) == 0
+    return root / "geo" / "last.pt"
+
+
+def test_export_eval_and_parity_of_a_crop_geometry_model(geometry_checkpoint, small_bop, tmp_path, capsys):
+    onnx = tmp_path / "geo.onnx"
+    assert main(["export", "--checkpoint", str(geometry_checkpoint), "--out", str(onnx), "--int8",
+                 "--calib", str(small_bop), "--calib-split", "train", "--calib-samples", "16"]) == 0
+    capsys.readouterr()
+    scores = {}
+    for flag, path in (("--checkpoint", geometry_checkpoint), ("--model", onnx)):
+        out = tmp_path / flag.strip("-")
+        assert main(["eval", flag, str(path), "--data", str(small_bop), "--split", "test", "--out", str(out)]) == 0
+        scores[flag] = json.loads((out / "eval.json").read_text())
+    # the runtime feeds the file each crop's geometry exactly as evaluation feeds the checkpoint
+    assert scores["--model"]["mean"]["add_err_mm_median"] == pytest.approx(
+        scores["--checkpoint"]["mean"]["add_err_mm_median"], abs=1e-3)
+    assert main(["parity", "--checkpoint", str(geometry_checkpoint), "--onnx", str(onnx), "--int8",
+                 str(onnx.with_name("geo.int8.onnx")), "--data", str(small_bop), "--split", "test",
+                 "--max-drift-mm", "0.01", "--out", str(tmp_path / "parity")]) in (0, 1)
+    report = json.loads((tmp_path / "parity.json").read_text())
+    assert report["backends"]["onnx_fp32"]["drift"]["all"]["add_mm_mean"] < 0.01
+
+
+def test_a_calibration_set_folder_cannot_calibrate_a_crop_geometry_model(geometry_checkpoint, tmp_path, capsys):
+    folder = tmp_path / "calib"
+    folder.mkdir()
+    (folder / "meta.json").write_text("{}")
+    assert main(["export", "--checkpoint", str(geometry_checkpoint), "--out", str(tmp_path / "m.onnx"),
+                 "--int8", "--calib", str(folder)]) == 2
+    assert "calibrate it from a BOP root" in capsys.readouterr().err
