@@ -109,7 +109,10 @@ class ModelMetadata:
         raise MetadataError(f"object id {obj_id} is not one this model knows ({known})")
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        d = asdict(self)
+        if not d["crop_geometry"]:
+            del d["crop_geometry"]  # files of two-input models stay readable by runtimes before it
+        return json.dumps(d, sort_keys=True)
 
     @staticmethod
     def from_json(text: str) -> ModelMetadata:

@@ -192,6 +192,10 @@ def test_crop_geometry_in_the_metadata_and_the_graph_must_agree(model_factory, h
         PoseSession(model_factory(table, helpers.make_metadata(16, (1, 2, 3), crop_geometry=True)))
     with pytest.raises(MetadataError, match="does not belong to this graph"):
         PoseSession(model_factory(table, helpers.make_metadata(16, (1, 2, 3)), kind="geometry"))
-    bad = json.loads(helpers.make_metadata(16, (1, 2, 3)).to_json()) | {"crop_geometry": "yes"}
+    # a file without the input does not write the key, so runtimes from before it read it
+    plain = json.loads(helpers.make_metadata(16, (1, 2, 3)).to_json())
+    assert "crop_geometry" not in plain
+    assert json.loads(helpers.make_metadata(16, (1, 2, 3), crop_geometry=True).to_json())["crop_geometry"] is True
+    bad = plain | {"crop_geometry": "yes"}
     with pytest.raises(MetadataError, match="crop_geometry must be true or false"):
         PoseSession(model_factory(table, metadata_json=json.dumps(bad), kind="geometry"))
