@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.backends import available_backends, backend_spec, make_predictor, model_file, unavailable_reason
-from bench.inputs import held_out_batches, metadata_from_checkpoint, random_crops
+from bench.inputs import held_out_batches, metadata_from_checkpoint, random_crops, random_geometry
 from bench.machine import compiled_peak_probe, machine_info
 from bench.macs import count_model_macs, efficiency_table, graph_block_macs, mac_breakdown
 from bench.report import SCHEMA, _json_default, markdown, targets
@@ -112,8 +112,8 @@ class Bench:
         if not a.int8:
             from export.quantize import quantize_int8
 
-            images, index, source = self.calibration_crops()
-            quantize_int8(fp32, int8, images, index, method="minmax")
+            images, index, geometry, source = self.calibration_crops()
+            quantize_int8(fp32, int8, images, index, method="minmax", geometry=geometry)
             self.calibration_source = source
         for p in (fp32, int8):
             if not p.is_file():
@@ -127,31 +127,43 @@ class Bench:
         return {"checkpoint": Path(a.checkpoint), "fp32": fp32, "int8": int8}
 
     def calibration_crops(self):
-        """(images (N,3,S,S) float32, obj_index (N,) int64, description)."""
+        """(images (N,3,S,S) float32, obj_index (N,) int64, geometry (N,3) float32 or None (for
+        a model that reads the crop geometry), description)."""
         import numpy as np
+
+        from runtime.geometry import crop_geometry
 
         a = self.args
         S = self.meta.input_size
         n = max(a.calib_count, 1)
+        takes = self.meta.crop_geometry
         if a.calib:
             from export.calib_set import load_calibration_set
+            from runtime.errors import PoselectrError
+
+            if takes:
+                raise PoselectrError(f"--calib {a.calib}: this model reads each crop's place in the frame, "
+                                     "which a calibration set folder does not store; give --data ROOT instead")
 
             cs = load_calibration_set(a.calib, S, expected_mean=self.meta.mean,
                                       expected_std=self.meta.std, expected_colour=self.meta.colour)
-            return (np.asarray(cs.images, np.float32), np.asarray(cs.obj_index, np.int64),
+            return (np.asarray(cs.images, np.float32), np.asarray(cs.obj_index, np.int64), None,
                     f"calibration set {a.calib} ({len(cs)} crops, sha256 {cs.sha256[:12]})")
         if a.data:
-            images, index = [], []
+            images, index, geometry = [], [], []
             # calibrate on another split than the one scored, as a deployment would
             batches, _ = held_out_batches(a.data, self.cfg, self.meta, a.calib_split, n)
             for b in batches():
                 images.append(np.asarray(b["image"], np.float32))
                 index.append(np.asarray(b["obj_index"], np.int64))
-            images, index = np.concatenate(images)[:n], np.concatenate(index)[:n]
-            return images, index, f"{len(images)} crops of {a.data}/{a.calib_split}"
+                geometry.append(crop_geometry(b["K"], b["box"]))
+            images, index, geometry = (np.concatenate(v)[:n] for v in (images, index, geometry))
+            return (images, index, geometry if takes else None,
+                    f"{len(images)} crops of {a.data}/{a.calib_split}")
         images = random_crops(self.meta, n, seed=1)
         index = np.arange(len(images), dtype=np.int64) % len(self.meta.objects)
-        return (images, index, f"{len(images)} random smooth 8-bit images normalized by the "
+        return (images, index, random_geometry(len(images), seed=1) if takes else None,
+                f"{len(images)} random smooth 8-bit images normalized by the "
                 "runtime's Normalizer (no dataset given: ranges are not a trained model's)")
 
     # --- measurements -------------------------------------------------------------------------
@@ -287,7 +299,8 @@ class Bench:
         fp32, int8 = folder / f"{label}.onnx", folder / f"{label}.int8.onnx"
         export_onnx(model, meta, fp32)
         imgs = random_crops(meta, 16, seed=2)
-        quantize_int8(fp32, int8, imgs, np.zeros(len(imgs), np.int64))
+        quantize_int8(fp32, int8, imgs, np.zeros(len(imgs), np.int64),
+                      geometry=random_geometry(len(imgs), seed=2) if meta.crop_geometry else None)
         S = mcfg.input_size
         specs = {
             "torch-fp32": {"setup": "torch", "model_config": dataclasses.asdict(mcfg), "threads": t,

@@ -80,7 +80,7 @@ def pnp_table(checkpoint: Path, data: Path, split: str, limit: int) -> str:
     import torch
 
     from poselectr.checkpoint import load_checkpoint
-    from poselectr.evaluate import PoseRecord, evaluation_set, objects_from_checkpoint
+    from poselectr.evaluate import PoseRecord, batch_crop_geometry, evaluation_set, objects_from_checkpoint
     from poselectr.models import build_model
     from poselectr.models.coord_head import PREFIX, CoordinateHead
     from runtime.errors import PoselectrError
@@ -103,7 +103,7 @@ def pnp_table(checkpoint: Path, data: Path, split: str, limit: int) -> str:
     for b in crops.batches(64):
         with torch.inference_mode():
             pose, dense = model(torch.from_numpy(b["image"]), torch.from_numpy(b["obj_index"]),
-                                with_coords=True)
+                                batch_crop_geometry(b), with_coords=True)
         dense = dense.float().numpy()
         R, t = decode_pose(pose.float().numpy(), b["K"], b["box"], cfg.model.translation, cfg.model.rotation)
         for i in range(len(R)):

@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     model, cfg, ck = model_from_checkpoint(a.checkpoint)
     model.eval()
     m = cfg.model
+    if m.crop_geometry:
+        p.error(f"{a.checkpoint} reads the crop geometry (--crop-geometry); this probe refits heads on the "
+                "node features alone, which would not compare")
     val_set = PoseCropDataset(a.data, a.split, input_size=m.input_size, train=False, translation=m.translation,
                               rotation=m.rotation, object_list=[o["obj_id"] for o in ck["objects"]])
     ids, meshes = dataset_meshes(a.data)

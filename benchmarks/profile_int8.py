@@ -89,6 +89,8 @@ def profile(path: str, threads: int, runs: int, batch: int, opt: str, spinning: 
     rng = np.random.default_rng(0)
     feed = {inp[0].name: rng.standard_normal((batch, 3, S, S)).astype(np.float32),
             inp[1].name: np.zeros(batch, np.int64)}
+    if len(inp) > 2:  # a model that reads the crop geometry: a box right of centre
+        feed[inp[2].name] = np.tile(np.array([[0.2, -0.1, 0.25]], np.float32), (batch, 1))
     warm = 20
     t0 = time.perf_counter()
     for _ in range(warm + runs):

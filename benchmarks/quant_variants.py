@@ -203,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     meta = read_metadata(a.fp32)
+    if meta.crop_geometry:
+        p.error(f"{a.fp32} reads the crop geometry (--crop-geometry); these variants feed crops alone")
     if a.calib:
         from export.calib_set import load_calibration_set
 

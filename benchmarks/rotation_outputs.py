@@ -27,7 +27,7 @@ def rotation_table(checkpoint: Path, data: Path, split: str, limit: int) -> str:
     import torch
 
     from poselectr.checkpoint import model_from_checkpoint
-    from poselectr.evaluate import evaluation_set, objects_from_checkpoint
+    from poselectr.evaluate import batch_crop_geometry, evaluation_set, objects_from_checkpoint
     from runtime.geometry import encode_rotation, project_to_so3
 
     model, cfg, ck = model_from_checkpoint(checkpoint)
@@ -37,7 +37,8 @@ def rotation_table(checkpoint: Path, data: Path, split: str, limit: int) -> str:
     rows: dict[int, list[tuple[np.ndarray, float, float]]] = {}
     for b in crops.batches(64):
         with torch.inference_mode():
-            out = model(torch.from_numpy(b["image"]), torch.from_numpy(b["obj_index"])).float().numpy()
+            out = model(torch.from_numpy(b["image"]), torch.from_numpy(b["obj_index"]),
+                        batch_crop_geometry(b)).float().numpy()
         M = out[:, :9].reshape(-1, 3, 3).astype(np.float64)
         target = encode_rotation(b["R"].astype(np.float64), b["t"].astype(np.float64), cfg.model.rotation)
         R = project_to_so3(M)

@@ -57,7 +57,9 @@ QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # Clip is EfficientNet-Lite's ReLU6, folded the same way; Pad is its static 'SAME' padding, kept
 # in uint8 (zero pads to the zero point) rather than a float round trip on every stride-2 input.
 OP_TYPES_TO_QUANTIZE = QUANTIZED_OPS + ("Relu", "Clip", "Pad")
-DEFAULT_FLOAT_SCOPES = ("/head/out/",)
+# /head/geometry/: the crop-geometry input (`--crop-geometry`) is a correction of a few percent
+# whose rays reach past the calibration boxes' on other cameras; 3 x hidden MACs, kept float
+DEFAULT_FLOAT_SCOPES = ("/head/out/", "/head/geometry/")
 DISTILL_CONV = re.compile(r"^/stages\.\d+/conv/Conv$")
 
 
@@ -130,8 +132,8 @@ def gemm_weight_overrides(model_path: str | Path) -> dict[str, list[dict]]:
 
 
 def default_float_nodes(model_path: str | Path) -> list[str]:
-    """Nodes kept float by default: the pose head's output layer and the distilling convs (see
-    module doc)."""
+    """Nodes kept float by default: the pose head's output layer, the distilling convs (see
+    module doc) and the crop-geometry input's layer (`DEFAULT_FLOAT_SCOPES`)."""
     return [n for n in quantizable_nodes(model_path)
             if any(s in n for s in DEFAULT_FLOAT_SCOPES) or DISTILL_CONV.match(n)]
 

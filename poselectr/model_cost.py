@@ -23,13 +23,19 @@ class ModelProfile:
     threads: int
 
 
+def _geometry(model: torch.nn.Module) -> torch.Tensor | None:
+    """A (1, 3) crop geometry (a box right of centre) for a model that reads it, else None."""
+    head = getattr(model, "head", None)
+    return torch.tensor([[0.2, -0.1, 0.25]]) if getattr(head, "geometry", None) is not None else None
+
+
 def count_macs(model: torch.nn.Module, input_size: int) -> int:
     """Multiply-accumulates of one batch-1 forward (torch's FLOP counter / 2)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     x = torch.zeros(1, 3, input_size, input_size)
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        model(x, torch.zeros(1, dtype=torch.long))
+        model(x, torch.zeros(1, dtype=torch.long), _geometry(model))
     return counter.get_total_flops() // 2
 
 
@@ -38,11 +44,12 @@ def measure_latency(model: torch.nn.Module, input_size: int, runs: int = 50,
     """Batch-1 forward latencies [ms] after warm-up, eager fp32."""
     x = torch.randn(1, 3, input_size, input_size)
     idx = torch.zeros(1, dtype=torch.long)
+    geometry = _geometry(model)
     times = []
     with torch.inference_mode():
         for i in range(warmup + runs):
             start = time.perf_counter()
-            model(x, idx)
+            model(x, idx, geometry)
             if i >= warmup:
                 times.append((time.perf_counter() - start) * 1000.0)
     return np.array(times)

@@ -58,7 +58,7 @@ class OpenVinoSession(PoseSession):
         names = {n for i in model.inputs for n in i.get_names()}
         wanted = (INPUT_IMAGE, INPUT_OBJECT) + ((INPUT_GEOMETRY,) if self.metadata.crop_geometry else ())
         missing = [n for n in wanted if n not in names]
-        if missing or set(names) - set(wanted) or not any(OUTPUT_POSE in o.get_names() for o in model.outputs):
+        if missing or len(model.inputs) != len(wanted) or not any(OUTPUT_POSE in o.get_names() for o in model.outputs):
             raise ModelLoadError(f"{self.path}: this poselectr model takes {', '.join(map(repr, wanted))} "
                                  f"and returns '{OUTPUT_POSE}' (inputs: {sorted(names)}); re-export it")
         batch = model.input(INPUT_IMAGE).get_partial_shape()[0]

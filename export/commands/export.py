@@ -55,16 +55,13 @@ def calibration_arrays(calib: Path, meta, split: str, samples: int):
 
     BOP crops are made by the runtime's own Preprocessor from the frame and the GT box, so int8
     ranges are calibrated on exactly what the deployed runtime feeds the model; with them comes
-    each crop's `runtime.geometry.crop_geometry`, for a model that reads it (`meta.crop_geometry`).
+    each crop's `runtime.geometry.crop_geometry`, for a model that reads it (`meta.crop_geometry`;
+    a calibration set folder does not store it: None).
     """
     from export.calib_set import calibration_hash, load_calibration_set
     from runtime.errors import PoselectrError
 
     if (calib / "meta.json").is_file():
-        if meta.crop_geometry:
-            raise PoselectrError(f"--calib {calib}: this model reads each crop's place in the frame "
-                                 "(--crop-geometry), which a calibration set folder does not store; "
-                                 "calibrate it from a BOP root (--calib ROOT)")
         cs = load_calibration_set(calib, meta.input_size, expected_mean=meta.mean,
                                   expected_std=meta.std, expected_colour=meta.colour)
         n = min(samples, len(cs)) if samples else len(cs)
@@ -187,6 +184,12 @@ def run(args: argparse.Namespace) -> int:
     meta = model_metadata(cfg, objects)
     calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
              if args.calib is not None else None)
+    if args.int8 and meta.crop_geometry and calib[3] is None:
+        from runtime.errors import PoselectrError
+
+        raise PoselectrError(f"--calib {args.calib}: this model reads each crop's place in the frame "
+                             "(--crop-geometry), which a calibration set folder does not store; "
+                             "calibrate it from a BOP root (--calib ROOT)")
     info = export_onnx(model, meta, args.out, opset=args.opset, dynamic_batch=args.dynamic_batch,
                        sparsemax=args.sparsemax, probe=(calib[0], calib[1], calib[3]) if calib else None)
     report = {"fp32": {**asdict(info), "path": str(info.path),

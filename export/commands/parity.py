@@ -126,7 +126,7 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
         obj_index = np.concatenate([b["obj_index"] for b in batches])
         geometry = crop_geometry(np.concatenate([b["K"] for b in batches]), np.concatenate([b["box"] for b in batches]))
         outputs, facts = emulated_outputs(path, images, obj_index, target,
-                                          geometry=geometry if meta.crop_geometry else None)
+                                          geometry=geometry if sess.metadata.crop_geometry else None)
         report["machines"]["target"], report["onnxruntime"]["target"] = facts["machine"], facts["onnxruntime"]
         report["emulated_seconds"][label] = facts["seconds"]
         backends = {f"{host}:{label}": sess.infer, f"{target}:{label}": ReplayPredictor(images, outputs)}

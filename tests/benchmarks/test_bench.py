@@ -284,3 +284,31 @@ def test_int8_peak_follows_the_widest_int8_instruction(flags, macs_per_cycle):
     peak = int8_peaks(machine, {}, cores=2)["vnni"]
     assert peak["macs_per_cycle_per_core"] == macs_per_cycle
     assert peak["gops"] == pytest.approx(2 * macs_per_cycle * 2 * 2.0)
+
+
+def test_bench_runs_a_crop_geometry_model_on_every_backend(tmp_path):
+    """A model that reads the crop geometry is timed, calibrated and run end to end with it
+    (its third input fed on every backend; the pipeline's from the box)."""
+    cfg = make_config("edge", **TINY, crop_geometry=True)
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    path = tmp_path / "geo.pt"
+    objects = [dict(obj_id=i + 1, name=f"obj{i + 1}", diameter=0.1, symmetric=False,
+                    bbox_min=(-0.05,) * 3, bbox_size=(0.1,) * 3) for i in range(2)]
+    save_checkpoint(path, {"config": cfg.to_dict(), "model": model.state_dict(), "objects": objects})
+    backends = "torch-fp32,ort-fp32,ort-int8" + (",openvino-int8" if _has_openvino() else "")
+    rc = main(["bench", "--checkpoint", str(path), "--out", str(tmp_path / "b"), "--backends", backends,
+               "--threads", "1", "--batch", "1", "--runs", "3", "--rounds", "2", "--warmup", "1",
+               "--max-seconds", "0.5", "--e2e-frames", "3", "--no-scaling", "--no-probe", "--calib-count", "4"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "b" / "bench.json").read_text())
+    assert rep["skipped"] == [], rep["skipped"]
+    assert {r["backend"] for r in rep["backends"]} == set(backends.split(","))
+    assert all(_finite(r["latency_ms"]["p50"]) for r in rep["backends"])
+    assert rep["e2e"] and all(_finite(e["fps"]) and e["fps"] > 0 for e in rep["e2e"])
+
+
+def _has_openvino() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("openvino") is not None

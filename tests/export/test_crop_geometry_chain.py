@@ -42,9 +42,21 @@ def test_export_eval_and_parity_of_a_crop_geometry_model(geometry_checkpoint, sm
 
 
 def test_a_calibration_set_folder_cannot_calibrate_a_crop_geometry_model(geometry_checkpoint, tmp_path, capsys):
+    import numpy as np
+
+    from export.calib_set import write_calibration_set
+    from poselectr.checkpoint import model_from_checkpoint
+
+    _, cfg, _ = model_from_checkpoint(geometry_checkpoint)
+    S = cfg.model.input_size
     folder = tmp_path / "calib"
-    folder.mkdir()
-    (folder / "meta.json").write_text("{}")
-    assert main(["export", "--checkpoint", str(geometry_checkpoint), "--out", str(tmp_path / "m.onnx"),
-                 "--int8", "--calib", str(folder)]) == 2
+    crops = [(np.zeros((3, S, S), np.float32), 0) for _ in range(4)]
+    write_calibration_set(crops, folder, input_size=S, mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225),
+                          source="zeros")
+    out = tmp_path / "m.onnx"
+    assert main(["export", "--checkpoint", str(geometry_checkpoint), "--out", str(out), "--int8",
+                 "--calib", str(folder)]) == 2
     assert "calibrate it from a BOP root" in capsys.readouterr().err
+    assert not out.exists()  # refused before any file is written
+    # without --int8 the folder's crops only probe the fp32 export, which needs no geometry
+    assert main(["export", "--checkpoint", str(geometry_checkpoint), "--out", str(out), "--calib", str(folder)]) == 0

@@ -313,7 +313,8 @@ def test_a_crop_geometry_model_exports_a_third_input_and_quantizes_with_the_crop
     geos = (np.random.default_rng(0).uniform(-0.4, 0.4, (24, 3)) * [1, 1, 0.5] + [0, 0, 0.25]).astype(np.float32)
     with pytest.raises(PoselectrError, match="reads each crop's geometry"):
         quantize_int8(path, tmp_path / "geo.int8.onnx", images, obj)
-    quantize_int8(path, tmp_path / "geo.int8.onnx", images, obj, geometry=geos)
+    res = quantize_int8(path, tmp_path / "geo.int8.onnx", images, obj, geometry=geos)
+    assert [n for n in res.excluded_nodes if "/head/geometry/" in n]  # the input's layer stays float
     s8 = PoseSession(tmp_path / "geo.int8.onnx")
     assert s8.metadata.crop_geometry and s8.metadata.precision == "int8"
     q = s8.infer(x.numpy(), idx.numpy(), geo.numpy())
