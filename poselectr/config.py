@@ -177,6 +177,12 @@ class TrainConfig:
     validation, `best.pt` and so export use; training goes on from the raw weights. Ramped up
     over the first updates (`WeightAverage`). 0 (default): no average, the raw weights are
     validated and kept.
+    `fresh_lr_mult`: with `init`, the learning rate of the tensors the warm start left at their
+    initialisation (a grown crop-geometry input or fine-features branch, a new object's output
+    layer, the coordinate head), as a multiple of `lr`. A late stage runs at a small `lr` that
+    fine-tunes trained weights, and a zero-initialised input learns next to nothing at it
+    (stage 12a: the crop-geometry weights at |w| ~ 1e-3 after 1,800 steps at 4e-5). 1 (default):
+    one rate for all.
     """
 
     epochs: int = 8
@@ -196,6 +202,7 @@ class TrainConfig:
     crop_shift_jitter: float = 0.15
     coord_weight: float = 0.0
     ema: float = 0.0
+    fresh_lr_mult: float = 1.0
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:

@@ -121,8 +121,9 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
                                  f"targets on a {side}x{side} grid, which only online rendering gives "
                                  "(train with --online N), or pass --coord-weight 0")
         model.coord_head = CoordinateHead(cfg.model.dim, cfg.model.num_objects)
+    fresh: list[str] = []  # tensors the warm start left at their initialisation
     if tc.init and not resume:
-        init_from_checkpoint(model, cfg, tc.init)
+        fresh = init_from_checkpoint(model, cfg, tc.init)
     elif backbone_weights and not resume:
         load_backbone_weights(model, cfg, backbone_weights)
     freeze = tc.backbone_freeze if tc.backbone_freeze >= 0 else DEFAULT_FREEZE.get(cfg.model.backbone, 0)
@@ -143,25 +144,30 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
                                       project_rotation=tc.loss.project_rotation,
                                       eta_orthogonal=tc.loss.eta_orthogonal,
                                       eta_chordal=tc.loss.eta_chordal)
-    # fused: one kernel for all parameters; the per-tensor loop cost ~10% of a CPU step.
-    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=tc.lr,
-                           weight_decay=tc.weight_decay, fused=True)
+    last_path = out / "last.pt"
+    ck = None
+    if resume:
+        if not last_path.is_file():
+            raise PoselectrError(f"--resume: no checkpoint at {last_path}; start without --resume")
+        ck = load_checkpoint(last_path)
+        fresh = list(ck.get("fresh_params", []))
+    opt = torch.optim.Adam(_param_groups(model, fresh, tc), lr=tc.lr, weight_decay=tc.weight_decay,
+                           fused=True)  # fused: one kernel; the per-tensor loop cost ~10% of a CPU step
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=tc.lr_decay)
     start_epoch, start_step, history = 0, 0, []
     resumed_sums: dict | None = None
     spent_before = 0.0  # wall time [s] the run had spent before this process (resume)
     best, stale = -math.inf, 0
-    last_path = out / "last.pt"
-    if resume:
-        if not last_path.is_file():
-            raise PoselectrError(f"--resume: no checkpoint at {last_path}; start without --resume")
-        ck = load_checkpoint(last_path)
+    if ck is not None:
         if ck["config_obj"].model != cfg.model:
             raise PoselectrError(f"{last_path} was trained with another model config; "
                                  "resume with the same preset/variant or a new --out")
         if ck["config_obj"].train.ema != tc.ema:
             raise PoselectrError(f"{last_path} was trained with --ema {ck['config_obj'].train.ema:g}; "
                                  "resume with it or a new --out")
+        if ck["config_obj"].train.fresh_lr_mult != tc.fresh_lr_mult:
+            raise PoselectrError(f"{last_path} was trained with --fresh-lr-mult "
+                                 f"{ck['config_obj'].train.fresh_lr_mult:g}; resume with it or a new --out")
         if (ck["config_obj"].train.coord_weight > 0) != (tc.coord_weight > 0):
             raise PoselectrError(f"{last_path} was trained with --coord-weight "
                                  f"{ck['config_obj'].train.coord_weight:g}; resume with it or a new --out")
@@ -221,7 +227,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             "scheduler": sched.state_dict(), "epoch": epoch, "step_in_epoch": step,
             "history": history, "best_metric": best, "stale_epochs": stale,
             "torch_rng": torch.get_rng_state(), "objects": [o.__dict__ for o in objects],
-            "elapsed_s": spent_before + time.perf_counter() - t_start,
+            "elapsed_s": spent_before + time.perf_counter() - t_start, "fresh_params": fresh,
             **({"ema": ema.state_dict()} if ema is not None else {}),
         }
 
@@ -341,6 +347,21 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
     if rank == 0 and stopped_early:
         log.info("early stop: validation ADD(-S) did not improve for %d epochs", stale)
     return TrainResult(best, len(history), history, out / "best.pt")
+
+
+def _param_groups(model, fresh: list[str], tc) -> list[dict]:
+    """Adam's parameter groups: every trainable tensor at `tc.lr`, and those named in `fresh`
+    (left at their initialisation by a warm start) at `tc.lr * tc.fresh_lr_mult` when that is not
+    1. The base group comes first: the logged learning rate is its."""
+    boost = set(fresh) if tc.fresh_lr_mult != 1.0 else set()
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    groups = [{"params": [p for n, p in named if n not in boost]}]
+    boosted = [p for n, p in named if n in boost]
+    if boosted:
+        groups.append({"params": boosted, "lr": tc.lr * tc.fresh_lr_mult})
+    elif boost:
+        log.warning("--fresh-lr-mult %g: the warm start left no trainable tensor fresh", tc.fresh_lr_mult)
+    return groups
 
 
 def load_backbone_weights(model, cfg: Config, weights: str | Path) -> None:

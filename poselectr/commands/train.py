@@ -77,6 +77,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init", type=Path, metavar="CKPT",
                    help="start from this checkpoint's weights (fresh optimizer and schedule): a "
                         "second training stage; the model flags must match it")
+    p.add_argument("--fresh-lr-mult", type=float, metavar="X",
+                   help="with --init: the learning rate of the tensors the warm start leaves at their "
+                        "initialisation (a grown --crop-geometry input or --fine-features branch, a new "
+                        "object's output layer) is X times --lr (default 1)")
     p.add_argument("--online", type=int, default=0, metavar="N",
                    help="render N fresh training crops per epoch from DATA's meshes and scene "
                         "distribution instead of reading the training split (which then only "
@@ -145,7 +149,8 @@ def build_config(args: argparse.Namespace, num_objects: int):
               "max_steps_per_epoch": args.steps_per_epoch, "seed": args.seed,
               "num_workers": args.workers, "init": str(args.init) if args.init else None,
               "crop_scale_jitter": tuple(args.crop_scale_jitter) if args.crop_scale_jitter else None,
-              "crop_shift_jitter": args.crop_shift_jitter, "coord_weight": args.coord_weight, "ema": args.ema}
+              "crop_shift_jitter": args.crop_shift_jitter, "coord_weight": args.coord_weight, "ema": args.ema,
+              "fresh_lr_mult": args.fresh_lr_mult}
     bf16 = args.bf16 if args.bf16 is not None else cfg.model.backbone.startswith("resnet")
     t = replace(t, loss=loss, bf16=bf16,
                 **{k: v for k, v in fields.items() if v is not None})

@@ -196,6 +196,27 @@ def test_crop_geometry_grows_from_zero_trains_on_the_crops_geometry_and_is_evalu
     assert "different model" in capsys.readouterr().err
 
 
+def test_fresh_lr_mult_trains_what_the_warm_start_grew_at_its_own_rate_and_resumes(small_bop, tmp_path, capsys):
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert main([*TRAIN, "--data", str(small_bop), "--out", str(first), "--epochs", "1"]) == 0
+    grow = [*TRAIN, "--data", str(small_bop), "--out", str(second), "--crop-geometry", "--init",
+            str(first / "best.pt"), "--lr", "1e-4", "--lr-decay", "0.5", "--fresh-lr-mult", "20"]
+    assert main([*grow, "--epochs", "1"]) == 0
+    ck = load_checkpoint(second / "last.pt")
+    assert ck["fresh_params"] == ["head.geometry.weight"]
+    base, boosted = ck["optimizer"]["param_groups"]
+    assert len(boosted["params"]) == 1 and boosted["lr"] == pytest.approx(20 * base["lr"])
+    assert base["lr"] == pytest.approx(1e-4 * 0.5)  # after one epoch's decay, as the one group before
+    # the grown weights moved at 20x the rate: further than any trained tensor's by the same steps
+    moved = ck["model"]["head.geometry.weight"].abs().max()
+    assert moved > 5e-3
+    # resumes with the same groups; a different multiplier is refused
+    assert main([*grow, "--epochs", "2", "--resume"]) == 0
+    assert load_checkpoint(second / "last.pt")["epoch"] == 2
+    assert main([*grow[:-1], "5", "--epochs", "3", "--resume"]) == 2
+    assert "--fresh-lr-mult" in capsys.readouterr().err
+
+
 def test_init_from_a_model_of_other_objects_keeps_all_but_the_output_layer(small_bop, tmp_path):
     from dataclasses import replace
 
