@@ -38,15 +38,6 @@ def random_crops(meta, n: int, seed: int = 0):
     return Normalizer(meta)(crops)
 
 
-def random_geometry(n: int, seed: int = 0):
-    """(n, 3) float32 plausible `runtime.geometry.crop_geometry` rows (rays within +-0.4, sizes
-    0.05-0.45 of f): the stand-in for a model that reads the crop geometry, where no box is."""
-    import numpy as np
-
-    u = np.random.default_rng(seed).uniform(0.0, 1.0, (n, 3))
-    return np.stack([0.8 * u[:, 0] - 0.4, 0.8 * u[:, 1] - 0.4, 0.05 + 0.4 * u[:, 2]], axis=1).astype(np.float32)
-
-
 def held_out_batches(data: str, cfg, meta, split: str = "test", limit: int | None = None,
                    batch_size: int = 64):
     """(batches_fn, points) over the crops `poselectr eval` scores (`poselectr.evaluate.

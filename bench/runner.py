@@ -11,12 +11,13 @@ from pathlib import Path
 from typing import Any
 
 from bench.backends import available_backends, backend_spec, make_predictor, model_file, unavailable_reason
-from bench.inputs import held_out_batches, metadata_from_checkpoint, random_crops, random_geometry
+from bench.inputs import held_out_batches, metadata_from_checkpoint, random_crops
 from bench.machine import compiled_peak_probe, machine_info
 from bench.macs import count_model_macs, efficiency_table, graph_block_macs, mac_breakdown
 from bench.report import SCHEMA, _json_default, markdown, targets
 from bench.stats import contention, latency_stats, paired_ratio
 from bench.workers import Worker, interleave
+from runtime.geometry import plausible_crop_geometry
 
 
 class Bench:
@@ -162,7 +163,7 @@ class Bench:
                     f"{len(images)} crops of {a.data}/{a.calib_split}")
         images = random_crops(self.meta, n, seed=1)
         index = np.arange(len(images), dtype=np.int64) % len(self.meta.objects)
-        return (images, index, random_geometry(len(images), seed=1) if takes else None,
+        return (images, index, plausible_crop_geometry(len(images), seed=1) if takes else None,
                 f"{len(images)} random smooth 8-bit images normalized by the "
                 "runtime's Normalizer (no dataset given: ranges are not a trained model's)")
 
@@ -300,7 +301,7 @@ class Bench:
         export_onnx(model, meta, fp32)
         imgs = random_crops(meta, 16, seed=2)
         quantize_int8(fp32, int8, imgs, np.zeros(len(imgs), np.int64),
-                      geometry=random_geometry(len(imgs), seed=2) if meta.crop_geometry else None)
+                      geometry=plausible_crop_geometry(len(imgs), seed=2) if meta.crop_geometry else None)
         S = mcfg.input_size
         specs = {
             "torch-fp32": {"setup": "torch", "model_config": dataclasses.asdict(mcfg), "threads": t,

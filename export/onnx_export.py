@@ -26,6 +26,7 @@ import onnx
 import torch
 
 from runtime.errors import PoselectrError
+from runtime.geometry import plausible_crop_geometry
 from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, ModelMetadata
 from runtime.model_file import set_metadata, write_model
 
@@ -133,14 +134,14 @@ def export_onnx(model: torch.nn.Module, metadata: ModelMetadata, out_path: str |
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(2 if dynamic_batch else 1, 3, s, s, generator=gen)
     idx = torch.zeros(x.shape[0], dtype=torch.long)
-    checks = [(x, idx, _random_geometry(x.shape[0], gen))]
+    checks = [(x, idx, torch.from_numpy(plausible_crop_geometry(x.shape[0], seed=0)))]
     if probe is not None:
         images, obj = torch.as_tensor(probe[0], dtype=torch.float32), torch.as_tensor(probe[1])
         if images.ndim != 4 or tuple(images.shape[1:]) != (3, s, s) or len(obj) != len(images):
             raise PoselectrError(f"probe crops must be (N, 3, {s}, {s}) with N object indices, "
                                  f"got {tuple(images.shape)} and {tuple(obj.shape)}")
         geo = (torch.as_tensor(probe[2], dtype=torch.float32)[:16] if len(probe) > 2 and probe[2] is not None
-               else _random_geometry(min(16, len(images)), gen))
+               else torch.from_numpy(plausible_crop_geometry(min(16, len(images)), seed=1)))
         checks.append((images[:16], obj[:16].long(), geo))
     else:
         images, obj = x, idx
@@ -212,13 +213,6 @@ def run_onnx_bytes(model_bytes: bytes, images: np.ndarray, obj_index: np.ndarray
     if geometry is not None:
         feeds[INPUT_GEOMETRY] = geometry.astype(np.float32)
     return sess.run(None, feeds)[0]
-
-
-def _random_geometry(n: int, gen: torch.Generator) -> torch.Tensor:
-    """(n, 3) crop geometries of plausible boxes (rays within +-0.4, sizes 0.05-0.45 of f), for
-    the checks of a model that reads them; ignored by the others."""
-    u = torch.rand(n, 3, generator=gen)
-    return torch.stack([0.8 * u[:, 0] - 0.4, 0.8 * u[:, 1] - 0.4, 0.05 + 0.4 * u[:, 2]], dim=1)
 
 
 def _opset(proto: onnx.ModelProto) -> int:

@@ -246,6 +246,14 @@ def crop_geometry(K: np.ndarray, box: np.ndarray) -> np.ndarray:
                      box[..., 2] / focal(K)], axis=-1).astype(np.float32)
 
 
+def plausible_crop_geometry(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) float32 `crop_geometry` rows of plausible boxes (rays within +-0.4, sizes 0.05-0.45
+    of f): the stand-in where a model that reads the crop geometry runs without real boxes
+    (export checks, benchmark inputs and calibration without a dataset)."""
+    u = np.random.default_rng(seed).uniform(0.0, 1.0, (n, 3))
+    return np.stack([0.8 * u[:, 0] - 0.4, 0.8 * u[:, 1] - 0.4, 0.05 + 0.4 * u[:, 2]], axis=1).astype(np.float32)
+
+
 def square_box(x: float, y: float, w: float, h: float, scale: float = 1.0) -> np.ndarray:
     """Square crop box (cx, cy, size) [px] around an axis-aligned box (x, y, w, h) [px]."""
     return np.array([x + 0.5 * w, y + 0.5 * h, max(w, h) * scale], dtype=np.float64)
