@@ -244,7 +244,8 @@ class Bench:
         out = {}
         for backend in backends:
             predictor = make_predictor(backend, self.model, model_file(backend, files), max(a.threads))
-            summary = score(predict(predictor, batches(), self.meta.translation, self.meta.rotation),
+            summary = score(predict(predictor, batches(), self.meta.translation, self.meta.rotation,
+                                    self.meta.objects),
                             list(self.meta.objects), points)
             out[backend] = {"mean_add_or_adds": summary["mean"]["add_or_adds"],
                             "per_object": {k: v["add_or_adds"] for k, v in summary["per_object"].items()},

@@ -164,7 +164,7 @@ def add_scorer(a, meta):
 
     def scorer(path: Path) -> float:
         records = predict(PoseSession(path, threads=a.threads).infer, batches(), meta.translation,
-                          meta.rotation)
+                          meta.rotation, meta.objects)
         return score(records, list(meta.objects), points)["mean"]["add_or_adds"]
 
     return scorer

@@ -94,7 +94,7 @@ def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, obj
         objects: the model's objects; points: obj_id -> (m, 3) model points [m].
     """
     names = list(backends)
-    records = {n: predict(backends[n], batches_fn(), translation, rotation) for n in names}
+    records = {n: predict(backends[n], batches_fn(), translation, rotation, objects) for n in names}
     summaries = {n: score(records[n], objects, points) for n in names}
     ref = names[0]
     report: dict = {"reference": ref, "backends": {}, "gates": {}, "passed": True}

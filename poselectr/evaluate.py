@@ -22,8 +22,8 @@ import numpy as np
 
 from runtime import metrics
 from runtime.errors import PoselectrError
-from runtime.geometry import crop_geometry, decode_pose
-from runtime.metadata import ObjectInfo
+from runtime.geometry import correct_depth, crop_geometry, decode_pose
+from runtime.metadata import ObjectInfo, depth_coefficients
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -69,7 +69,8 @@ class EvaluationSet:
 
     def predict(self, predictor: Predictor, batch_size: int = 64) -> list[PoseRecord]:
         """Decoded poses of `predictor` on every crop."""
-        return predict(predictor, self.batches(batch_size), self.translation, self.rotation)
+        return predict(predictor, self.batches(batch_size), self.translation, self.rotation,
+                       self.objects)
 
     def score(self, records: list[PoseRecord], k: float = 0.1) -> dict:
         """`score` of decoded poses against this split (see there for the summary's keys)."""
@@ -165,7 +166,7 @@ def iterate(dataset, batch_size: int = 64, limit: int = 0) -> Iterator[dict]:
 
 
 def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
-            rotation: str = "egocentric") -> list[PoseRecord]:
+            rotation: str = "egocentric", objects: Iterable[ObjectInfo] = ()) -> list[PoseRecord]:
     """Run `predictor` over batches of dataset items and decode the poses.
 
     Args:
@@ -175,12 +176,17 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
             torch (converted with np.asarray).
         translation: the model's translation mode.
         rotation: the model's rotation mode.
+        objects: the model's objects, whose depth corrections (`ObjectInfo.depth_correction`)
+            are applied as the runtime applies them; none given: uncorrected.
     """
+    objects = tuple(objects)
     records: list[PoseRecord] = []
     for b in batches:
         out = predictor(_np(b["image"]).astype(np.float32), _np(b["obj_index"]).astype(np.int64),
                         crop_geometry(_np(b["K"]), _np(b["box"])))
         R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation)
+        front = t[:, 2] > 0
+        t[front] = correct_depth(t[front], depth_coefficients(objects, _np(b["obj_id"])[front]))
         for i in range(len(R)):
             records.append(PoseRecord(
                 obj_id=int(_np(b["obj_id"])[i]), scene_id=int(_np(b["scene_id"])[i]),

@@ -210,6 +210,32 @@ def decode_pose(
     return R, t
 
 
+def correct_depth(t: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
+    """Translations moved along their rays by a fitted off-axis depth correction.
+
+    A model that reads depth from a crop alone is biased by the ray's angle (perspective
+    stretches an off-axis object radially; see `crop_geometry`). `poselectr fit-depth` fits, per
+    object, log(z_est / z_true) ~= c0 + c1 * |r|^2 with r = (x/z, y/z) of the estimate, and this
+    divides it out. Scaling along the ray keeps the projection, so the box the pose explains is
+    unchanged.
+
+    Args:
+        t: (B, 3) translations [m], z > 0.
+        coefficients: (B, 2) (c0, c1) per row (unitless); zeros leave a row as it is.
+
+    Returns:
+        (B, 3) corrected translations [m].
+    """
+    t = np.asarray(t, dtype=np.float64)
+    c = np.asarray(coefficients, dtype=np.float64).reshape(-1, 2)
+    scale = np.ones(len(t))
+    on = np.any(c != 0, axis=1)  # rows without a correction stay bit for bit, however extreme
+    with np.errstate(all="ignore"):  # a ray at z ~ 0 overflows: the decoder flags that pose
+        r2 = (t[on, 0] / t[on, 2]) ** 2 + (t[on, 1] / t[on, 2]) ** 2
+        scale[on] = np.exp(-(c[on, 0] + c[on, 1] * r2))
+    return t * scale[:, None]
+
+
 def project_points(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Project model points into the image.
 

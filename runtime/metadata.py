@@ -2,7 +2,8 @@
 
 Export writes it, the runtime reads it: input size, normalization, colour order, translation
 and rotation parameterization (files without `rotation` predate it and are egocentric), objects
-(ids, names, diameters [m], symmetry, 3D box [m], outline points [m] for tracking), the model
+(ids, names, diameters [m], symmetry, 3D box [m], outline points [m] for tracking, the fitted
+off-axis depth correction), the model
 config and the calibration set's hash. One JSON document under the key ``poselectr``.
 
 Model I/O, fixed by schema version 1:
@@ -16,8 +17,12 @@ Model I/O, fixed by schema version 1:
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
+
+import numpy as np
 
 from runtime.errors import PoselectrError
 
@@ -41,6 +46,20 @@ def _point(p: Any) -> tuple[float, float, float]:
     return (x, y, z)
 
 
+def _depth_correction(c: Any) -> tuple[float, ...]:
+    c = tuple(float(v) for v in c)
+    if len(c) not in (0, 2) or not all(math.isfinite(v) for v in c):
+        raise ValueError(f"depth_correction must be two finite numbers (c0, c1) or empty, got {c}")
+    return c
+
+
+def depth_coefficients(objects: Sequence[ObjectInfo], obj_ids: Sequence[int]) -> np.ndarray:
+    """(B, 2) `runtime.geometry.correct_depth` coefficients of the objects `obj_ids` (B,) name;
+    zeros for objects without a correction."""
+    by_id = {o.obj_id: o.depth_correction for o in objects}
+    return np.array([by_id.get(int(i)) or (0.0, 0.0) for i in obj_ids], dtype=np.float64).reshape(-1, 2)
+
+
 @dataclass(frozen=True)
 class ObjectInfo:
     """One object the model knows. Lengths in metres.
@@ -50,6 +69,9 @@ class ObjectInfo:
     detector draws, which the network was trained on), where the 3D box's centre is not (a cone
     seen from above projects its centre 17% of the box off its silhouette's). Empty for files
     exported before it existed; the tracker then centres boxes on the 3D box's centre.
+
+    `depth_correction`: (c0, c1) of `runtime.geometry.correct_depth`, fitted on validation scenes
+    by `poselectr fit-depth`; every decoder of the model's outputs applies it. Empty: none.
     """
 
     obj_id: int
@@ -59,6 +81,7 @@ class ObjectInfo:
     bbox_min: tuple[float, float, float]
     bbox_size: tuple[float, float, float]
     outline: tuple[tuple[float, float, float], ...] = ()
+    depth_correction: tuple[float, ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ObjectInfo:
@@ -68,7 +91,8 @@ class ObjectInfo:
                    symmetric=bool(d["symmetric"]),
                    bbox_min=tuple(float(v) for v in d["bbox_min"]),
                    bbox_size=tuple(float(v) for v in d["bbox_size"]),
-                   outline=tuple(_point(p) for p in d.get("outline", ())))
+                   outline=tuple(_point(p) for p in d.get("outline", ())),
+                   depth_correction=_depth_correction(d.get("depth_correction", ())))
 
     def corners(self) -> list[tuple[float, float, float]]:
         """The 8 corners [m] of the model's axis-aligned 3D box."""
@@ -112,6 +136,9 @@ class ModelMetadata:
         d = asdict(self)
         if not d["crop_geometry"]:
             del d["crop_geometry"]  # files of two-input models stay readable by runtimes before it
+        for o in d["objects"]:
+            if not o["depth_correction"]:
+                del o["depth_correction"]  # uncorrected models' files stay byte-identical
         return json.dumps(d, sort_keys=True)
 
     @staticmethod

@@ -13,8 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from runtime.geometry import decode_pose
-from runtime.metadata import ModelMetadata
+from runtime.geometry import correct_depth, decode_pose
+from runtime.metadata import ModelMetadata, depth_coefficients
 
 
 class Detection(NamedTuple):
@@ -84,7 +84,7 @@ def decode_outputs(
         detections: the B detections the crops came from.
         squares: (B, 3) square crop boxes (cx, cy, side) [px].
         K: (3, 3) camera matrix [px] of the (undistorted) frame.
-        metadata: the model's metadata (translation mode, object names).
+        metadata: the model's metadata (translation mode, object names, depth corrections).
 
     Returns:
         B poses in input order; rows that cannot be poses are flagged ``valid=False``.
@@ -106,6 +106,9 @@ def decode_outputs(
     if ok.any():
         R[ok], t[ok] = decode_pose(outputs[ok], K, squares[ok], metadata.translation,
                                    metadata.rotation)
+        front = ok & (t[:, 2] > 0)  # those behind the camera are flagged below, uncorrected
+        ids = [d.obj_id for d, f in zip(detections, front) if f]
+        t[front] = correct_depth(t[front], depth_coefficients(metadata.objects, ids))
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):

@@ -71,6 +71,10 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
         sess = open_session(path, backend, threads=threads)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
+        if [o.depth_correction for o in sess.metadata.objects] != [o.depth_correction for o in objects]:
+            # the runtime decodes with the file's correction: a stale one would ship untested poses
+            raise PoselectrError(f"{path} carries another depth correction than {checkpoint} "
+                                 "(`poselectr fit-depth`); re-export it from the checkpoint")
         if sess.metadata.crop_geometry != cfg.model.crop_geometry:
             raise PoselectrError(f"{path} {'reads' if sess.metadata.crop_geometry else 'does not read'} the crop "
                                  f"geometry and {checkpoint} {'does' if cfg.model.crop_geometry else 'does not'}; "

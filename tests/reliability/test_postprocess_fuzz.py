@@ -90,3 +90,23 @@ def test_non_finite_output_is_reported_and_spoils_nothing_else(good, bad, where,
         assert p.valid == alone.valid and p.reason == alone.reason
         np.testing.assert_array_equal(p.R, alone.R)
         np.testing.assert_array_equal(p.t, alone.t)
+
+
+CORRECTED = ModelMetadata(input_size=32, objects=(ObjectInfo(1, "block", 0.1, False, (-0.05,) * 3, (0.1,) * 3,
+                                                             depth_correction=(0.02, -0.1)),), translation="site")
+
+
+@settings(max_examples=300, deadline=None)
+@given(out=st.one_of(finite32, finite64), sq=squares, K=cameras)
+def test_a_depth_corrected_model_still_gives_a_pose_in_front_of_the_camera_or_a_flag(out, sq, K):
+    with np.errstate(all="ignore"):
+        (pose,) = decode_outputs(np.atleast_2d(out), [Detection(1, (0.0, 0.0, 10.0, 10.0))],
+                                 np.asarray(sq, dtype=np.float64)[None], K, CORRECTED)
+        (plain,) = _decode(out, sq, K, "site")
+    if pose.valid:
+        assert np.all(np.isfinite(pose.t)) and pose.t[2] > 0 and pose.reason == ""
+        # along the uncorrected pose's ray: x/z and y/z agree (cross-multiplied: z may be tiny)
+        with np.errstate(all="ignore"):
+            np.testing.assert_allclose(pose.t[:2] * plain.t[2], plain.t[:2] * pose.t[2], rtol=1e-9)
+    else:
+        assert np.isnan(pose.t).all() and pose.reason

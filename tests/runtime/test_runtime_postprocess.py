@@ -111,3 +111,50 @@ def test_crop_geometry_is_the_ray_through_the_box_centre_and_its_size_over_f():
     u, v, _ = K @ np.array([g[1, 0], g[1, 1], 1.0])
     np.testing.assert_allclose([u, v], boxes[1, :2], atol=1e-3)
     assert crop_geometry(np.broadcast_to(K, (2, 3, 3)), boxes).shape == (2, 3)
+
+
+def test_correct_depth_divides_the_fitted_bias_out_along_the_ray():
+    from runtime.geometry import correct_depth
+
+    t = np.array([[0.0, 0.0, 0.8], [0.3, -0.4, 1.0], [0.3, -0.4, 1.0]])
+    c = np.array([[0.02, -0.1], [0.02, -0.1], [0.0, 0.0]])
+    out = correct_depth(t, c)
+    # on the axis only c0 acts; at |r|^2 = 0.25 the bias is 0.02 - 0.025
+    np.testing.assert_allclose(out[:, 2], [0.8 * np.exp(-0.02), np.exp(0.005), 1.0], rtol=1e-12)
+    np.testing.assert_allclose(np.cross(out, t), 0.0, atol=1e-15)  # moved along its own ray only
+
+
+def test_each_object_decodes_with_its_own_depth_correction(helpers):
+    from dataclasses import replace
+
+    meta = helpers.make_metadata(32, (3, 7), translation="site")
+    corrected = (replace(meta.objects[0], depth_correction=(np.log(1.25), 0.0)), meta.objects[1])
+    meta_c = replace(meta, objects=corrected)
+    t = np.array([0.05, -0.03, 0.8])
+    box = (300.0, 200.0, 60.0, 50.0)
+    sq = square_box(*box, meta.crop_scale)
+    code = np.concatenate([np.eye(3).reshape(-1), encode_translation(t, K, sq, "site")])[None]
+    codes = np.repeat(code, 2, axis=0)
+    dets = [Detection(3, box), Detection(7, box)]
+    p3, p7 = decode_outputs(codes, dets, np.stack([sq, sq]), K, meta_c)
+    np.testing.assert_allclose(p3.t, t / 1.25, atol=1e-12)  # object 3 reads 25% too far: corrected
+    np.testing.assert_allclose(p7.t, t, atol=1e-12)  # object 7 has none
+    # the correction travels in the model file's metadata; uncorrected objects write no key
+    from runtime.metadata import ModelMetadata
+
+    d = json.loads(meta_c.to_json())
+    assert "depth_correction" not in d["objects"][1]
+    assert ModelMetadata.from_json(meta_c.to_json()).objects == corrected
+    assert meta.to_json() == replace(meta, objects=tuple(meta.objects)).to_json()
+
+
+def test_a_malformed_depth_correction_is_a_metadata_error(helpers):
+    import pytest
+
+    from runtime.metadata import MetadataError, ModelMetadata
+
+    d = json.loads(helpers.make_metadata().to_json())
+    for bad in ([0.1], [0.1, "nan"], [0.1, 0.2, 0.3]):
+        d["objects"][0]["depth_correction"] = bad
+        with pytest.raises(MetadataError, match="depth_correction must be two finite numbers"):
+            ModelMetadata.from_json(json.dumps(d))
