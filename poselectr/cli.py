@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     "synth": "poselectr.commands.synth",
     "train": "poselectr.commands.train",
     "eval": "poselectr.commands.evaluate",
+    "fit-depth": "poselectr.commands.fit_depth",
     "ablate": "poselectr.commands.ablate",
     "export": "export.commands.export",
     "parity": "export.commands.parity",

@@ -1,0 +1,140 @@
+"""`poselectr fit-depth`: fit the off-axis depth correction on validation scenes, write a checkpoint.
+
+The model's poses on a validation split (never the split you will report) give, per object,
+the depth bias as a function of the off-axis angle (`poselectr.depth_fit`); the output
+checkpoint is the same model with that correction in its objects, which `eval`, `export` (into
+the model file's metadata), `parity`, `run` and `demo` apply. Before it writes, a held-out
+estimate is printed: ADD(-S) with the correction fitted on the even image ids scored on the
+odd ones and vice versa.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = "fit a per-object off-axis depth correction on validation scenes; write a checkpoint carrying it"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from poselectr import depth_fit
+    from poselectr.data.arguments import add_data_arguments
+    from runtime.arg_types import non_negative_int, positive_int
+
+    p.add_argument("--checkpoint", type=Path, required=True, help="PyTorch checkpoint (.pt)")
+    add_data_arguments(p, default_split="train")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt); may be --checkpoint")
+    p.add_argument("--update-model", type=Path, action="append", default=[], metavar="ONNX",
+                   help="also write the correction into this file exported from --checkpoint (its "
+                        "metadata only: the graph, and the int8 weights you validated, stay); repeatable")
+    p.add_argument("--max-log-error", type=float, default=depth_fit.MAX_ABS_LOG_ERROR, metavar="E",
+                   help="fit on the crops whose |log(z_est / z_true)| is under E (default 0.1, ~10%%): "
+                        "the bias, not the failures")
+    p.add_argument("--min-crops", type=positive_int, default=depth_fit.MIN_CROPS,
+                   help="an object with fewer crops within --max-log-error is left uncorrected")
+    p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+    from dataclasses import asdict, replace
+
+    import torch
+
+    from export.parity import flips
+    from poselectr import depth_fit
+    from poselectr.checkpoint import model_from_checkpoint, save_checkpoint
+    from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
+    from runtime.errors import PoselectrError
+    from runtime.output_paths import check_output_file
+
+    check_output_file(args.out, "--out", (".pt",))
+    if not args.max_log_error > 0:
+        raise PoselectrError(f"--max-log-error must be positive, got {args.max_log_error}")
+    if args.split == "test":
+        print("warning: fitting on the test split; report accuracy on other images than these",
+              file=sys.stderr)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
+    files = [_readable_model_file(f, objects_from_checkpoint(ckpt), cfg, args.checkpoint) for f in args.update_model]
+    # refitting a corrected checkpoint starts again from the model's own depth
+    raw = tuple(replace(o, depth_correction=()) for o in objects_from_checkpoint(ckpt))
+    m = cfg.model
+    crops = evaluation_set(args.data, args.split, raw, m.input_size, m.translation, m.rotation,
+                           limit=args.limit, targets=args.targets, detections=args.detections)
+    print(f"{args.checkpoint}: poses of {len(crops)} crops of {args.data}/{args.split} ...", flush=True)
+    records = crops.predict(torch_predictor(model), args.batch_size)
+    kw = dict(max_abs_log_error=args.max_log_error, min_crops=args.min_crops)
+    fitted = depth_fit.fit_objects(records, raw, **kw)
+    before = crops.score(records)
+    held_out = crops.score(depth_fit.cross_fitted(records, raw, **kw))
+    in_sample = depth_fit.apply(records, fitted)
+
+    print("\n| object | crops | c0 | c1 (per |r|^2) | mean abs log z error [%] (in sample) |")
+    print("|---|---:|---:|---:|---:|")
+    for o in fitted:
+        idx = [i for i, r in enumerate(records) if r.obj_id == o.obj_id]
+        gt = [records[i].t_gt for i in idx]
+        if not o.depth_correction:
+            print(f"| {o.name} | {len(idx)} | none: under {args.min_crops} crops within "
+                  f"--max-log-error | | |")
+            continue
+        e0 = depth_fit.log_depth_error([records[i].t_est for i in idx], gt)
+        e1 = depth_fit.log_depth_error([in_sample[i].t_est for i in idx], gt)
+        c0, c1 = o.depth_correction
+        print(f"| {o.name} | {len(idx)} | {c0:+.4f} | {c1:+.4f} | {100 * abs(e0).mean():.2f} -> "
+              f"{100 * abs(e1).mean():.2f} |")
+    b, h = before["mean"]["add_or_adds"], held_out["mean"]["add_or_adds"]
+    change = flips(before, held_out, raw)
+    lo, hi = change["change_ci95"]
+    print(f"\nheld out (fitted on even image ids, scored on odd, and vice versa): mean ADD(-S) "
+          f"{before['threshold_k']}d {b:.1f}% -> {h:.1f}% ({h - b:+.1f}, 95% interval {lo:+.1f} .. {hi:+.1f}; "
+          f"{change['gained']} crops gained, {change['lost']} lost)")
+    if h < b:
+        print("warning: the correction loses on held-out images of this root; the model's depth "
+              "is not biased by the off-axis angle here, or the root holds too few crops", file=sys.stderr)
+    # the model users get (an --ema last.pt's average), not a training state to resume
+    payload = {k: ckpt[k] for k in ("epoch", "history", "best_metric") if k in ckpt}
+    payload.update(config=ckpt["config"], model=model.state_dict(),
+                   objects=[asdict(o) for o in fitted],
+                   depth_fit={"data": str(args.data), "split": args.split, "crops": len(records),
+                              "held_out_before": b, "held_out_after": h, "held_out_change_ci95": [lo, hi]})
+    save_checkpoint(args.out, payload)
+    print(f"wrote {args.out}: `poselectr eval`, `export`, `parity` and the runtime apply its correction")
+    for path, proto, meta in files:
+        with_correction(proto, meta, fitted, path)
+        print(f"wrote the correction into {path}'s metadata")
+    return 0
+
+
+def _readable_model_file(path: Path, objects, cfg, checkpoint: Path):
+    """(path, onnx proto, metadata) of a model file exported from `checkpoint`, checked before
+    anything is fitted or written."""
+    import onnx
+
+    from poselectr.config import ModelConfig
+    from runtime.errors import PoselectrError
+    from runtime.model_file import read_metadata
+
+    meta = read_metadata(path)  # a clear error for a missing or foreign file
+    try:  # through the dataclass, so a file written before a config field existed reads its default
+        same_config = ModelConfig(**meta.model_config) == cfg.model
+    except (TypeError, ValueError):
+        same_config = False
+    if [o.obj_id for o in meta.objects] != [o.obj_id for o in objects] or not same_config:
+        raise PoselectrError(f"--update-model {path} was not exported from {checkpoint} (other objects or "
+                             "another model config); give a file exported from it")
+    return path, onnx.load(str(path)), meta
+
+
+def with_correction(proto, meta, fitted, path: Path) -> None:
+    """Write `meta` with the depth corrections of `fitted` (same objects, same order) into the
+    model `proto` and save it at `path`, atomically."""
+    from dataclasses import replace
+
+    from runtime.model_file import set_metadata, write_model
+
+    objects = tuple(replace(o, depth_correction=f.depth_correction) for o, f in zip(meta.objects, fitted))
+    set_metadata(proto, replace(meta, objects=objects))
+    write_model(proto, path)
