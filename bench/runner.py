@@ -100,6 +100,7 @@ class Bench:
     def models(self) -> dict[str, Path]:
         """The fp32 and int8 ONNX files: given, or exported/quantized into --out."""
         from runtime.errors import PoselectrError
+        from runtime.metadata import same_depth_correction
         from runtime.model_file import read_metadata
 
         a = self.args
@@ -125,6 +126,9 @@ class Bench:
                     f"{p} takes {meta.input_size}px crops of {len(meta.objects)} objects but the "
                     f"checkpoint {a.checkpoint} is {self.meta.input_size}px, "
                     f"{len(self.meta.objects)} objects; give models exported from this checkpoint")
+            if not same_depth_correction(meta.objects, self.meta.objects):
+                raise PoselectrError(f"{p} carries another depth correction than the checkpoint "
+                                     f"{a.checkpoint} (`poselectr fit-depth`); give models exported from it")
         return {"checkpoint": Path(a.checkpoint), "fp32": fp32, "int8": int8}
 
     def calibration_crops(self):

@@ -14,8 +14,11 @@ def add_split_args(p: argparse.ArgumentParser, limit: int) -> None:
     p.add_argument("--threads", type=int, default=2)
 
 
-def split_set(a: argparse.Namespace):
-    """(evaluation set of `a.data`/`a.split`, the predictor of `a.checkpoint`)."""
+def split_set(a: argparse.Namespace, raw: bool = False):
+    """(evaluation set of `a.data`/`a.split`, the predictor of `a.checkpoint`); `raw`: decoded
+    without the checkpoint's depth correction (`poselectr fit-depth`), as the model predicts."""
+    from dataclasses import replace
+
     import torch
 
     from poselectr.checkpoint import model_from_checkpoint
@@ -23,12 +26,16 @@ def split_set(a: argparse.Namespace):
 
     torch.set_num_threads(a.threads)
     model, cfg, ck = model_from_checkpoint(a.checkpoint)
-    es = evaluation_set(a.data, a.split, objects_from_checkpoint(ck), cfg.model.input_size,
+    objects = objects_from_checkpoint(ck)
+    if raw:
+        objects = tuple(replace(o, depth_correction=()) for o in objects)
+    es = evaluation_set(a.data, a.split, objects, cfg.model.input_size,
                         cfg.model.translation, cfg.model.rotation, limit=a.limit, seed=0)
     return es, torch_predictor(model)
 
 
-def split_records(a: argparse.Namespace):
-    """(evaluation set, its PoseRecords) of `a.checkpoint` on `a.data`/`a.split`."""
-    es, predictor = split_set(a)
+def split_records(a: argparse.Namespace, raw: bool = False):
+    """(evaluation set, its PoseRecords) of `a.checkpoint` on `a.data`/`a.split` (`raw`: see
+    `split_set`)."""
+    es, predictor = split_set(a, raw)
     return es, es.predict(predictor)

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_split_args(p, limit=2000)
     a = p.parse_args(argv)
-    es, records = split_records(a)
+    es, records = split_records(a, raw=True)  # the model's own bias, before any fitted correction
     e = depth_fit.log_depth_error([r.t_est for r in records], [r.t_gt for r in records])
     angle = off_axis_deg(np.array([r.t_gt for r in records]))
     print(f"{a.checkpoint} on {a.data}/{a.split}: {len(records)} crops; median |log z error| "

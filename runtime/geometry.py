@@ -216,8 +216,8 @@ def correct_depth(t: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
     A model that reads depth from a crop alone is biased by the ray's angle (perspective
     stretches an off-axis object radially; see `crop_geometry`). `poselectr fit-depth` fits, per
     object, log(z_est / z_true) ~= c0 + c1 * |r|^2 with r = (x/z, y/z) of the estimate, and this
-    divides it out. Scaling along the ray keeps the projection, so the box the pose explains is
-    unchanged.
+    divides it out. Scaling along the ray keeps the projected centre (the projected size scales by
+    the inverse), so the pose stays on the object the crop saw.
 
     Args:
         t: (B, 3) translations [m], z > 0.

@@ -6,7 +6,7 @@ and rotation parameterization (files without `rotation` predate it and are egoce
 off-axis depth correction), the model
 config and the calibration set's hash. One JSON document under the key ``poselectr``.
 
-Model I/O, fixed by schema version 1:
+Model I/O, fixed since schema version 1 (version 2 adds the objects' depth corrections):
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
             ``obj_index`` (B,) int64, index into `objects` (not the BOP object id)
             ``crop_geometry`` (B, 3) float32, only where `crop_geometry` is true: each crop's
@@ -27,7 +27,11 @@ import numpy as np
 from runtime.errors import PoselectrError
 
 METADATA_KEY = "poselectr"
-SCHEMA_VERSION = 1
+# Version 2 adds `ObjectInfo.depth_correction`. Files without one are still written as version 1,
+# so older runtimes read them; a runtime from before version 2 refuses a corrected file ("upgrade
+# the runtime") instead of silently decoding it without its correction.
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 INPUT_IMAGE = "image"
 INPUT_OBJECT = "obj_index"
 INPUT_GEOMETRY = "crop_geometry"
@@ -58,6 +62,11 @@ def depth_coefficients(objects: Sequence[ObjectInfo], obj_ids: Sequence[int]) ->
     zeros for objects without a correction."""
     by_id = {o.obj_id: o.depth_correction for o in objects}
     return np.array([by_id.get(int(i)) or (0.0, 0.0) for i in obj_ids], dtype=np.float64).reshape(-1, 2)
+
+
+def same_depth_correction(a: Sequence[ObjectInfo], b: Sequence[ObjectInfo]) -> bool:
+    """Whether two object lists (of a checkpoint, of model files) decode depth alike."""
+    return [o.depth_correction for o in a] == [o.depth_correction for o in b]
 
 
 @dataclass(frozen=True)
@@ -122,7 +131,9 @@ class ModelMetadata:
     # the graph takes a third input, INPUT_GEOMETRY (a model trained with `--crop-geometry`)
     crop_geometry: bool = False
     version: str = ""
-    schema_version: int = SCHEMA_VERSION
+    # written as the oldest version that holds the file's contents (see SCHEMA_VERSION), so it is
+    # not part of what the metadata says
+    schema_version: int = field(default=SCHEMA_VERSION, compare=False)
 
     def object_index(self, obj_id: int) -> int:
         """Index of BOP object id `obj_id` in `objects` (the model's `obj_index` input)."""
@@ -139,6 +150,7 @@ class ModelMetadata:
         for o in d["objects"]:
             if not o["depth_correction"]:
                 del o["depth_correction"]  # uncorrected models' files stay byte-identical
+        d["schema_version"] = 2 if any(o.depth_correction for o in self.objects) else 1
         return json.dumps(d, sort_keys=True)
 
     @staticmethod
@@ -152,11 +164,11 @@ class ModelMetadata:
             raise MetadataError(f"poselectr metadata must be a JSON object, got a "
                                 f"{type(d).__name__}; {redo}")
         version = d.get("schema_version")
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_VERSIONS:
             raise MetadataError(
                 f"metadata schema version {version!r} is not supported by this runtime "
-                f"(it reads version {SCHEMA_VERSION}); re-export the model with this version "
-                "of poselectr or upgrade the runtime"
+                f"(it reads versions {READABLE_VERSIONS[0]}-{READABLE_VERSIONS[-1]}); re-export the model "
+                "with this version of poselectr or upgrade the runtime"
             )
         try:
             objects = tuple(ObjectInfo.from_dict(o) for o in d.pop("objects"))

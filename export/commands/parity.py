@@ -59,6 +59,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     from poselectr.checkpoint import model_from_checkpoint
     from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
     from runtime.errors import PoselectrError
+    from runtime.metadata import same_depth_correction
     from runtime.session import open_session
 
     torch.set_num_threads(threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
@@ -71,7 +72,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
         sess = open_session(path, backend, threads=threads)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
-        if [o.depth_correction for o in sess.metadata.objects] != [o.depth_correction for o in objects]:
+        if not same_depth_correction(sess.metadata.objects, objects):
             # the runtime decodes with the file's correction: a stale one would ship untested poses
             raise PoselectrError(f"{path} carries another depth correction than {checkpoint} "
                                  "(`poselectr fit-depth`); re-export it from the checkpoint")
@@ -109,6 +110,7 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
     from poselectr.evaluate import evaluation_set
     from runtime.errors import PoselectrError
     from runtime.geometry import crop_geometry
+    from runtime.metadata import same_depth_correction
     from runtime.session import PoseSession
 
     if not models:
@@ -118,6 +120,9 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
     for path, sess in sessions.items():
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in meta.objects]:
             raise PoselectrError(f"{path} was exported for other objects than {models[0]}")
+        if not same_depth_correction(sess.metadata.objects, meta.objects):
+            raise PoselectrError(f"{path} carries another depth correction than {models[0]} "
+                                 "(`poselectr fit-depth`); compare files exported from one checkpoint")
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
                            limit=limit, targets=targets, detections=detections)
     host = platform.machine()

@@ -27,7 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt); may be --checkpoint")
     p.add_argument("--update-model", type=Path, action="append", default=[], metavar="ONNX",
                    help="also write the correction into this file exported from --checkpoint (its "
-                        "metadata only: the graph, and the int8 weights you validated, stay); repeatable")
+                        "metadata only: the graph, and the int8 weights you validated, stay); repeatable. "
+                        "Only its objects and config are checked: run `poselectr parity` on it after")
     p.add_argument("--max-log-error", type=float, default=depth_fit.MAX_ABS_LOG_ERROR, metavar="E",
                    help="fit on the crops whose |log(z_est / z_true)| is under E (default 0.1, ~10%%): "
                         "the bias, not the failures")
@@ -57,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
+    if "optimizer" in ckpt and Path(args.out).resolve() == Path(args.checkpoint).resolve():
+        raise PoselectrError(f"--out {args.out} is the training state `train --resume` reads "
+                             "(a last.pt); write the fitted checkpoint to another file")
     files = [_readable_model_file(f, objects_from_checkpoint(ckpt), cfg, args.checkpoint) for f in args.update_model]
     # refitting a corrected checkpoint starts again from the model's own depth
     raw = tuple(replace(o, depth_correction=()) for o in objects_from_checkpoint(ckpt))
@@ -73,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
 
     print("\n| object | crops | c0 | c1 (per |r|^2) | mean abs log z error [%] (in sample) |")
     print("|---|---:|---:|---:|---:|")
+    absent = [o.name for o in fitted if not any(r.obj_id == o.obj_id for r in records)]
+    if absent:
+        print(f"warning: no crops of {', '.join(absent)} in {args.data}/{args.split}: left uncorrected "
+              "(a correction the checkpoint had is dropped)", file=sys.stderr)
     for o in fitted:
         idx = [i for i, r in enumerate(records) if r.obj_id == o.obj_id]
         gt = [records[i].t_gt for i in idx]
@@ -99,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     payload.update(config=ckpt["config"], model=model.state_dict(),
                    objects=[asdict(o) for o in fitted],
                    depth_fit={"data": str(args.data), "split": args.split, "crops": len(records),
+                              "limit": args.limit, "max_log_error": args.max_log_error,
+                              "min_crops": args.min_crops,
                               "held_out_before": b, "held_out_after": h, "held_out_change_ci95": [lo, hi]})
     save_checkpoint(args.out, payload)
     print(f"wrote {args.out}: `poselectr eval`, `export`, `parity` and the runtime apply its correction")

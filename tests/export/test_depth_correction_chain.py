@@ -51,6 +51,10 @@ def test_the_fitted_checkpoint_carries_the_correction_and_eval_applies_it(checkp
     assert main(["fit-depth", "--checkpoint", str(fitted), "--data", str(small_bop), "--out", str(again), *LOOSE]) == 0
     assert objects_from_checkpoint(load_checkpoint(again)) == objects
     assert "held out (fitted on even image ids" in capsys.readouterr().out
+    # a last.pt is the training state `train --resume` reads: not overwritten by the fit
+    last = raw.with_name("last.pt")
+    assert main(["fit-depth", "--checkpoint", str(last), "--data", str(small_bop), "--out", str(last)]) == 2
+    assert "train --resume" in capsys.readouterr().err
     bad = tmp_path / "x.onnx"
     assert main(["fit-depth", "--checkpoint", str(raw), "--data", str(small_bop), "--out", str(bad)]) == 2
     assert "--out" in capsys.readouterr().err
@@ -81,6 +85,13 @@ def test_the_exported_files_decode_with_the_correction_and_parity_refuses_a_stal
     parity = ["parity", "--checkpoint", str(fitted), "--onnx", str(old), "--data", str(small_bop),
               "--split", "test", "--max-drift-mm", "0.01", "--out", str(tmp_path / "parity")]
     assert main(parity) == 2 and "another depth correction" in capsys.readouterr().err
+    # so do the emulated-target comparison (before any emulator starts) and bench's given files
+    assert main(["parity", "--target", "aarch64", "--onnx", str(onnx), "--int8", str(old), "--data",
+                 str(small_bop), "--split", "test", "--out", str(tmp_path / "target")]) == 2
+    assert "another depth correction" in capsys.readouterr().err
+    assert main(["bench", "--checkpoint", str(fitted), "--onnx", str(old), "--int8", str(old), "--out",
+                 str(tmp_path / "bench")]) == 2
+    assert "another depth correction" in capsys.readouterr().err
     # --update-model writes the fit into that file's metadata; its graph stays as it was. The file
     # is made as one exported before `crop_geometry` was a config field (the shipped edge file)
     import onnx

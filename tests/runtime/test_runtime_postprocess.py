@@ -144,6 +144,9 @@ def test_each_object_decodes_with_its_own_depth_correction(helpers):
 
     d = json.loads(meta_c.to_json())
     assert "depth_correction" not in d["objects"][1]
+    # a corrected file is schema 2, which runtimes before the correction refuse rather than
+    # decode without it; an uncorrected one stays schema 1
+    assert d["schema_version"] == 2 and json.loads(meta.to_json())["schema_version"] == 1
     assert ModelMetadata.from_json(meta_c.to_json()).objects == corrected
     assert meta.to_json() == replace(meta, objects=tuple(meta.objects)).to_json()
 
