@@ -17,6 +17,10 @@
 #      images keep the full meshes), ~77 min;
 #   5. from stage 4's best weights, 16 more epochs on new scenes (--seed 4) at lr 1e-4 x 0.88 with
 #      the training-only coordinate head (--coord-weight 1.0), decimated meshes, ~90 min.
+# Then no training: `poselectr fit-depth` fits each object's off-axis depth bias (log z error =
+# c0 + c1 |r|^2 in the estimated ray) on the separate validation root data/lmo_val (400 images of
+# their own scenes, never the test split) into the checkpoint, whose exports carry it
+# (docs/RESULTS.md, "The shipped LM-O model, Dec 21").
 # LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
 # the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%
@@ -53,10 +57,13 @@ $P train --data data/lmo --preset edge --online 19200 --epochs 16 --steps-per-ep
   --lr 1e-4 --lr-decay 0.88 --patience 0 --workers 1 --threads 2 --val-limit 600 \
   --init runs/lmo4/best.pt --seed 4 --online-max-faces 4000 --coord-weight 1.0 \
   --time-budget 106 --out runs/lmo5 ${RESUME:+--resume}
-$P eval --checkpoint runs/lmo5/best.pt --data data/lmo --split test --targets test_targets_bop19.json \
+[ -f data/lmo_val/synth_info.json ] || $P synth --preset lmo --models "$LMO_MODELS" --names $NAMES \
+  --train-images 400 --test-images 0 --images-per-scene 200 --seed 12 --out data/lmo_val --workers 2
+$P fit-depth --checkpoint runs/lmo5/best.pt --data data/lmo_val --split train --out runs/lmo5/best.depth.pt
+$P eval --checkpoint runs/lmo5/best.depth.pt --data data/lmo --split test --targets test_targets_bop19.json \
   --out runs/lmo5/eval
 mkdir -p poselectr/assets
-cp runs/lmo5/best.pt poselectr/assets/lmo.pt
+cp runs/lmo5/best.depth.pt poselectr/assets/lmo.pt
 $P export --checkpoint poselectr/assets/lmo.pt --out poselectr/assets/lmo.onnx --dynamic-batch \
   --int8 --calib data/lmo --calib-split train --calib-samples 256
 $P eval --model poselectr/assets/lmo.int8.onnx --data data/lmo --split test \

@@ -1,0 +1,32 @@
+"""The shipped checkpoints and their int8 files promise the same decoding.
+
+The runtime decodes a file with its own metadata and `eval --checkpoint` with the checkpoint's
+objects, so a file left behind when its checkpoint gained a depth correction would ship poses
+that no parity run measured. (The parity suite runs the edge pair on rendered scenes; the LM-O
+pair is scored outside the project on real photos, so this check is all CI has of it.)"""
+
+from pathlib import Path
+
+import pytest
+
+ASSETS = Path(__file__).resolve().parents[2] / "poselectr" / "assets"
+
+
+@pytest.mark.parametrize("name", ["edge", "lmo"])
+def test_a_shipped_int8_file_carries_its_checkpoints_objects_and_depth_correction(name):
+    from poselectr.checkpoint import load_checkpoint
+    from poselectr.config import ModelConfig
+    from poselectr.evaluate import objects_from_checkpoint
+    from runtime.session import PoseSession
+
+    ckpt = load_checkpoint(ASSETS / f"{name}.pt")
+    meta = PoseSession(ASSETS / f"{name}.int8.onnx").metadata
+    ours = objects_from_checkpoint(ckpt)
+    assert [o.obj_id for o in meta.objects] == [o.obj_id for o in ours]
+    assert [o.depth_correction for o in meta.objects] == [o.depth_correction for o in ours]
+    assert ModelConfig(**meta.model_config) == ckpt["config_obj"].model
+    assert meta.precision == "int8"
+    if name == "lmo":  # BOP's LM-O ids, with the real dataset's symmetries; corrected since Dec 21
+        assert [o.obj_id for o in ours] == [1, 5, 6, 8, 9, 10, 11, 12]
+        assert [o.symmetric for o in ours] == [False] * 5 + [True, True, False]
+        assert all(len(o.depth_correction) == 2 for o in ours)
