@@ -3,7 +3,7 @@
 The runtime decodes a file with its own metadata and `eval --checkpoint` with the checkpoint's
 objects, so a file left behind when its checkpoint gained a depth correction would ship poses
 that no parity run measured. (The parity suite runs the edge pair on rendered scenes; the LM-O
-pair is scored outside the project on real photos, so this check is all CI has of it.)"""
+pair is meant for real photos, which CI does not have, so this check is all CI has of it.)"""
 
 from pathlib import Path
 
