@@ -75,12 +75,12 @@ def run(args: argparse.Namespace) -> int:
     held_out = crops.score(depth_fit.cross_fitted(records, raw, **kw))
     in_sample = depth_fit.apply(records, fitted)
 
-    print("\n| object | crops | c0 | c1 (per |r|^2) | mean abs log z error [%] (in sample) |")
-    print("|---|---:|---:|---:|---:|")
     absent = [o.name for o in fitted if not any(r.obj_id == o.obj_id for r in records)]
     if absent:
         print(f"warning: no crops of {', '.join(absent)} in {args.data}/{args.split}: left uncorrected "
               "(a correction the checkpoint had is dropped)", file=sys.stderr)
+    print("\n| object | crops | c0 | c1 (per |r|^2) | mean abs log z error [%] (in sample) |")
+    print("|---|---:|---:|---:|---:|")
     for o in fitted:
         idx = [i for i, r in enumerate(records) if r.obj_id == o.obj_id]
         gt = [records[i].t_gt for i in idx]
