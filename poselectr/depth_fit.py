@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from runtime.geometry import correct_depth
-from runtime.metadata import ObjectInfo
+from runtime.metadata import ObjectInfo, depth_coefficients
 
 MAX_ABS_LOG_ERROR = 0.1  # crops whose depth is off by more (~10%) are failures, not the bias
 MIN_CROPS = 20
@@ -68,8 +68,6 @@ def fit_objects(records: Sequence, objects: Sequence[ObjectInfo],
 
 def apply(records: Sequence, objects: Sequence[ObjectInfo]) -> list:
     """The records with their translations corrected by the objects' `depth_correction`."""
-    from runtime.metadata import depth_coefficients
-
     if not records:
         return []
     T = np.array([r.t_est for r in records])

@@ -22,7 +22,7 @@ import numpy as np
 
 from runtime import metrics
 from runtime.errors import PoselectrError
-from runtime.geometry import correct_depth, crop_geometry, decode_pose
+from runtime.geometry import crop_geometry, decode_pose
 from runtime.metadata import ObjectInfo, depth_coefficients
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -184,9 +184,8 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
     for b in batches:
         out = predictor(_np(b["image"]).astype(np.float32), _np(b["obj_index"]).astype(np.int64),
                         crop_geometry(_np(b["K"]), _np(b["box"])))
-        R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation)
-        front = t[:, 2] > 0
-        t[front] = correct_depth(t[front], depth_coefficients(objects, _np(b["obj_id"])[front]))
+        R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation,
+                           depth_coefficients(objects, _np(b["obj_id"])))
         for i in range(len(R)):
             records.append(PoseRecord(
                 obj_id=int(_np(b["obj_id"])[i]), scene_id=int(_np(b["scene_id"])[i]),

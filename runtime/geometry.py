@@ -181,7 +181,7 @@ def decode_translation(
 
 def decode_pose(
     out: np.ndarray, K: np.ndarray, box: np.ndarray, mode: str = "site",
-    rotation: str = "egocentric",
+    rotation: str = "egocentric", depth_correction: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Network output 12-vectors -> (R, t).
 
@@ -192,6 +192,8 @@ def decode_pose(
         mode: translation mode of the model.
         rotation: rotation mode of the model (allocentric rotations turn along the ray through
             the decoded translation).
+        depth_correction: (B, 2) `correct_depth` coefficients per row (the objects'
+            `ObjectInfo.depth_correction`, `runtime.metadata.depth_coefficients`); None: none.
 
     Returns:
         R: (B, 3, 3) rotations; t: (B, 3) translations [m].
@@ -204,8 +206,10 @@ def decode_pose(
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (out.shape[0], 3, 3))
     t = decode_translation(out[:, 9:], K, box, mode)
     R = project_to_so3(out[:, :9])
+    ok = t[:, 2] > 0  # behind the camera there is no ray to turn along; the runtime flags those
+    if depth_correction is not None:
+        t[ok] = correct_depth(t[ok], np.asarray(depth_correction, dtype=np.float64).reshape(-1, 2)[ok])
     if rotation != "egocentric":
-        ok = t[:, 2] > 0  # behind the camera there is no ray to turn along; the runtime flags those
         R[ok] = decode_rotation(R[ok], t[ok], rotation)
     return R, t
 

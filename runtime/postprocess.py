@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from runtime.geometry import correct_depth, decode_pose
+from runtime.geometry import decode_pose
 from runtime.metadata import ModelMetadata, depth_coefficients
 
 
@@ -104,11 +104,9 @@ def decode_outputs(
     degenerate = finite & (np.linalg.norm(outputs[:, :9], axis=1) < 1e-12)
     ok = finite & ~degenerate
     if ok.any():
+        ids = [d.obj_id for d, k in zip(detections, ok) if k]
         R[ok], t[ok] = decode_pose(outputs[ok], K, squares[ok], metadata.translation,
-                                   metadata.rotation)
-        front = ok & (t[:, 2] > 0)  # those behind the camera are flagged below, uncorrected
-        ids = [d.obj_id for d, f in zip(detections, front) if f]
-        t[front] = correct_depth(t[front], depth_coefficients(metadata.objects, ids))
+                                   metadata.rotation, depth_coefficients(metadata.objects, ids))
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):
