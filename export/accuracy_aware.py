@@ -89,14 +89,15 @@ def quantize_with_accuracy_control(
     fp32_path: Path, out_path: Path, images: np.ndarray, obj_index: np.ndarray,
     evaluate: Evaluator, max_drop: float, method: str = "minmax", step: int = 2,
     max_trials: int = 12, reduce_range: bool = False, weights: str = "portable",
-    geometry: np.ndarray | None = None,
+    geometry: np.ndarray | None = None, rounding: str = "gptq", float_adds: bool = True,
 ) -> AccuracyAwareResult:
     """See module doc. `max_drop` in accuracy points (percent); `geometry`: the calibration
     crops' (N, 3) geometry, for a model that reads it."""
     fp32_acc = evaluate(fp32_path)
     exclude = list(default_float_nodes(fp32_path))
     res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
-                        reduce_range=reduce_range, weights=weights, geometry=geometry)
+                        reduce_range=reduce_range, weights=weights, geometry=geometry,
+                            rounding=rounding, float_adds=float_adds)
     acc = evaluate(out_path)
     trials = [{"excluded": len(exclude), "accuracy": acc}]
     fell_back: list[str] = []
@@ -111,7 +112,8 @@ def quantize_with_accuracy_control(
         fell_back += batch
         exclude += batch
         res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
-                            reduce_range=reduce_range, weights=weights, geometry=geometry)
+                            reduce_range=reduce_range, weights=weights, geometry=geometry,
+                            rounding=rounding, float_adds=float_adds)
         acc = evaluate(out_path)
         trials.append({"excluded": len(exclude), "accuracy": acc, "fell_back": batch})
     return AccuracyAwareResult(res, fp32_acc, acc, fell_back, trials)

@@ -29,6 +29,9 @@ Activations are uint8. Weights (`weights=`):
   it only for those targets, and run `parity` on the target CPU.
 `reduce_range` (7-bit weights) is ORT's own answer to the saturation, but it cost the same model
 6.2 mm (-1.2 points): one bit less on every weight is worse than the wider sum.
+The convolutions' weights are then re-rounded with GPTQ on the calibration crops (`rounding=`,
+export/gptq.py): the same grid, integers chosen for the layer's output instead of each weight's
+nearest point. On the edge model it took the int8 file's drift from 3.1 to 2.1 mm.
 """
 
 from __future__ import annotations
@@ -43,12 +46,14 @@ from pathlib import Path
 import numpy as np
 import onnx
 
+from export.gptq import round_conv_weights
 from runtime.errors import PoselectrError
 from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
 from runtime.model_file import read_metadata, set_metadata, write_model
 
 METHODS = ("minmax", "percentile", "entropy")
 WEIGHT_SCHEMES = ("portable", "s8")
+ROUNDINGS = ("gptq", "nearest")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # What the quantizer is told to quantize: the MAC-carrying ops, and Relu, which it folds into the
 # preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it
@@ -144,7 +149,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                   per_channel: bool = True, activation_type: str = "QUInt8",
                   op_types: Sequence[str] | None = None,
                   extra_options: dict | None = None, reduce_range: bool = False,
-                  weights: str = "portable", geometry: np.ndarray | None = None) -> QuantizeResult:
+                  weights: str = "portable", geometry: np.ndarray | None = None,
+                  rounding: str = "gptq", float_adds: bool = True) -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
     Args:
@@ -167,6 +173,11 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             (int8 everywhere: for VNNI x86-64 and ARM only; saturates on AVX2-only x86-64).
         geometry: (N, 3) float32 crop geometry of the calibration crops; required by a model
             that reads it (`metadata.crop_geometry`).
+        rounding: "gptq" (default): the convolutions' int8 weights rounded to minimise their
+            output error on the calibration crops (export/gptq.py; the edge model's drift 3.1 ->
+            2.1 mm); "nearest": each weight to its nearest grid point, ONNX Runtime's own.
+        float_adds: add quantized activations in float (`adds_in_float`), so the file computes
+            the same on every CPU; False leaves them to ONNX Runtime's QLinearAdd fusion.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -200,6 +211,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         # user overrides win, tensor by tensor
         extra["TensorQuantOverrides"] = {**gemm_weight_overrides(fp32_path),
                                          **extra.get("TensorQuantOverrides", {})}
+    if rounding not in ROUNDINGS:
+        raise PoselectrError(f"unknown int8 weight rounding {rounding!r}; use {' or '.join(ROUNDINGS)}")
     if activation_type not in ("QUInt8", "QInt8"):
         raise PoselectrError(f"activation_type must be QUInt8 or QInt8, got {activation_type!r}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -218,13 +231,46 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                             weight_type=QuantType.QInt8, nodes_to_exclude=exclude,
                             calibrate_method=calib, extra_options=extra, reduce_range=reduce_range,
                             calibration_cache_path=cache)
-        proto = onnx.load(str(q))
+        proto, pre_proto = onnx.load(str(q)), onnx.load(str(pre))
         if weights == "portable":  # against the graph that was quantized: its names
-            fit_uint8_weight_biases(proto, onnx.load(str(pre)))
+            fit_uint8_weight_biases(proto, pre_proto)
+        if rounding == "gptq":  # after the scales are final
+            batch = 16 if _dynamic_batch(pre_proto) else 1
+            round_conv_weights(proto, pre_proto, ArrayReader(images, obj_index, batch, geometry))
+        if float_adds:
+            adds_in_float(proto)
     set_metadata(proto, _with_precision(meta, "int8"))
     write_model(proto, out_path)
     quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")
     return QuantizeResult(Path(out_path), method, exclude, quantized)
+
+
+def adds_in_float(proto: onnx.ModelProto) -> int:
+    """Turn every Add of two dequantized activations into a Sum, in place; returns how many.
+
+    ONNX Runtime fuses DequantizeLinear x 2 -> Add -> QuantizeLinear into QLinearAdd, and its
+    kernels round differently on x86-64 and ARM: on the edge model, one grey level in a few
+    outputs of the sixth residual Add was the first difference between the two CPUs, every
+    tensor before it bit for bit equal, and the blocks after it spread it to a 1.08 mm pose
+    drift between them (200 validation crops; docs/RESULTS.md). Its QDQ fusion does not match
+    Sum, the same addition, so the residual adds run in float (IEEE: the same on every CPU) and
+    are requantized once after: drift between the CPUs 0.64 mm, at the cost of the float adds
+    of tensors of at most 40 x 40 x 24 values.
+    """
+    inits = {t.name for t in proto.graph.initializer}
+    dequantized = {n.output[0] for n in proto.graph.node
+                   if n.op_type == "DequantizeLinear" and n.input[0] not in inits}
+    changed = 0
+    for node in proto.graph.node:
+        if node.op_type == "Add" and len(node.input) == 2 and all(i in dequantized for i in node.input):
+            node.op_type = "Sum"
+            changed += 1
+    return changed
+
+
+def _dynamic_batch(proto: onnx.ModelProto) -> bool:
+    dim = proto.graph.input[0].type.tensor_type.shape.dim
+    return bool(dim) and not dim[0].HasField("dim_value")
 
 
 class _ClippedBiasWarningsDropped:

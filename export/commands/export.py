@@ -29,6 +29,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reduce-range", action="store_true",
                    help="7-bit weights: ONNX Runtime's own remedy for int16 saturation on AVX2-only "
                         "x86-64; the portable default needs none (7-bit doubled the edge model's drift)")
+    p.add_argument("--int8-rounding", default="gptq", choices=["gptq", "nearest"],
+                   help="gptq (default): round the convolutions' int8 weights to minimise their "
+                        "output error on the --calib crops (the edge model drifted 2.1 mm from "
+                        "fp32 instead of 3.1); nearest: each weight to its nearest grid point")
+    p.add_argument("--int8-adds", default="float", choices=["float", "fused"],
+                   help="float (default): the residual adds of quantized activations run in float, "
+                        "so the int8 file computes the same on x86-64 and ARM; fused: left to ONNX "
+                        "Runtime's QLinearAdd, whose rounding differs between the two")
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "
                         "on --val-data is within P points")
@@ -159,7 +167,9 @@ def check_arguments(args: argparse.Namespace) -> None:
     if budgets and not args.int8:
         raise PoselectrError(f"{budgets[0]} is a budget for the int8 file: add --int8 (and --calib)")
     int8_only = [f for f, given in (("--int8-weights", args.int8_weights != "portable"),
-                                    ("--reduce-range", args.reduce_range)) if given]
+                                    ("--reduce-range", args.reduce_range),
+                                    ("--int8-rounding", args.int8_rounding != "gptq"),
+                                    ("--int8-adds", args.int8_adds != "float")) if given]
     if int8_only and not args.int8:
         raise PoselectrError(f"{int8_only[0]} sets how the int8 file is quantized: add --int8 (and --calib)")
     if args.val_samples < 1:
@@ -222,7 +232,9 @@ def run(args: argparse.Namespace) -> int:
             budget = args.max_drift_mm if by_drift else args.max_add_drop
             aa = quantize_with_accuracy_control(args.out, out8, images, idx, evaluate, budget,
                                                 args.calib_method, reduce_range=args.reduce_range,
-                                                weights=args.int8_weights, geometry=geometry)
+                                                weights=args.int8_weights, geometry=geometry,
+                                                rounding=args.int8_rounding,
+                                                float_adds=args.int8_adds == "float")
             res = aa.result
             report["accuracy_aware"] = {"budget": "drift_mm" if by_drift else "add_points",
                                         "fp32_score": aa.fp32_accuracy,
@@ -238,13 +250,16 @@ def run(args: argparse.Namespace) -> int:
             from export.quantize import quantize_int8
 
             res = quantize_int8(args.out, out8, images, idx, args.calib_method, reduce_range=args.reduce_range,
-                                weights=args.int8_weights, geometry=geometry)
+                                weights=args.int8_weights, geometry=geometry,
+                                rounding=args.int8_rounding, float_adds=args.int8_adds == "float")
         report["int8"] = {"path": str(out8), "bytes": out8.stat().st_size, "method": res.method,
                           "calibration_samples": len(images), "calibration_hash": digest,
                           "reduce_range": args.reduce_range, "weights": args.int8_weights,
+                          "rounding": args.int8_rounding, "adds": args.int8_adds,
                           "kept_float": res.excluded_nodes, "dequantize_nodes": res.quantized_nodes}
         print(f"int8: {out8} ({report['int8']['bytes'] / 1e6:.2f} MB, {res.method}, "
               f"{len(images)} calibration crops, {args.int8_weights} weights, "
+              f"{args.int8_rounding} rounding, {args.int8_adds} adds, "
               f"{len(res.excluded_nodes)} nodes kept float)")
     report["seconds"] = time.perf_counter() - t0
     rep = args.out.with_name(args.out.name.removesuffix(".onnx") + ".export.json")

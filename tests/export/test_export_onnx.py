@@ -181,6 +181,8 @@ def test_percentile_and_entropy_clip_the_tails_minmax_keeps(exported, tmp_path):
     (["--int8"], "--int8 needs --calib"),
     (["--int8-weights", "s8"], "--int8-weights sets how the int8 file is quantized: add --int8"),
     (["--reduce-range"], "--reduce-range sets how the int8 file is quantized: add --int8"),
+    (["--int8-rounding", "nearest"], "--int8-rounding sets how the int8 file is quantized: add --int8"),
+    (["--int8-adds", "fused"], "--int8-adds sets how the int8 file is quantized: add --int8"),
     (["--int8", "--calib", "c", "--max-add-drop", "1", "--val-samples", "0"], "--val-samples takes"),
 ])
 def test_export_flags_are_checked_before_out_is_touched(tmp_path, capsys, flags, words):

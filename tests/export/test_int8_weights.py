@@ -14,13 +14,12 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
 from export.quantize import quantize_int8
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT, OUTPUT_POSE, ModelMetadata, ObjectInfo
-from runtime.model_file import set_metadata, write_model
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
 
 SIZE = 16
 
 
-def _conv_model(path, w1: np.ndarray, b1: np.ndarray, w2: np.ndarray) -> None:
+def _conv_model(write, path, w1: np.ndarray, b1: np.ndarray, w2: np.ndarray) -> None:
     """image (N,3,16,16) -> 1x1 conv w1 + b1 -> Relu -> 1x1 conv w2 (to 12) -> mean -> (N,12)."""
     nodes = [
         helper.make_node("Conv", [INPUT_IMAGE, "w1", "b1"], ["c1"], name="conv1"),
@@ -28,27 +27,10 @@ def _conv_model(path, w1: np.ndarray, b1: np.ndarray, w2: np.ndarray) -> None:
         helper.make_node("Conv", ["r1", "w2"], ["c2"], name="conv2"),
         helper.make_node("GlobalAveragePool", ["c2"], ["g"], name="pool"),
         helper.make_node("Flatten", ["g"], ["f"], name="flat"),
-        # the object index is an input of every poselectr model; here it adds zero
-        helper.make_node("Cast", [INPUT_OBJECT], ["o"], to=TensorProto.FLOAT, name="cast"),
-        helper.make_node("Unsqueeze", ["o", "ax"], ["o1"], name="unsq"),
-        helper.make_node("Mul", ["o1", "zero"], ["o0"], name="mul"),
-        helper.make_node("Add", ["f", "o0"], [OUTPUT_POSE], name="add"),
     ]
-    graph = helper.make_graph(
-        nodes, "convs",
-        [helper.make_tensor_value_info(INPUT_IMAGE, TensorProto.FLOAT, ["N", 3, SIZE, SIZE]),
-         helper.make_tensor_value_info(INPUT_OBJECT, TensorProto.INT64, ["N"])],
-        [helper.make_tensor_value_info(OUTPUT_POSE, TensorProto.FLOAT, ["N", 12])],
-        [numpy_helper.from_array(w1.astype(np.float32), "w1"), numpy_helper.from_array(b1.astype(np.float32), "b1"),
-         numpy_helper.from_array(w2.astype(np.float32), "w2"),
-         numpy_helper.from_array(np.array([1], np.int64), "ax"),
-         numpy_helper.from_array(np.zeros(1, np.float32), "zero")])
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    proto.ir_version = 8
-    objects = (ObjectInfo(1, "obj1", 0.1, False, (-0.05,) * 3, (0.1,) * 3),)
-    set_metadata(proto, ModelMetadata(input_size=SIZE, objects=objects, preset="edge"))
-    onnx.checker.check_model(proto)
-    write_model(proto, path)
+    write(path, nodes, "f", [numpy_helper.from_array(w1.astype(np.float32), "w1"),
+                           numpy_helper.from_array(b1.astype(np.float32), "b1"),
+                           numpy_helper.from_array(w2.astype(np.float32), "w2")], SIZE)
 
 
 def _run(path, x: np.ndarray) -> np.ndarray:
@@ -61,12 +43,12 @@ def _relative_error(fp32, int8, x: np.ndarray) -> float:
     return float(np.abs(_run(int8, x) - ref).max() / np.abs(ref).max())
 
 
-def test_portable_int8_weights_do_not_saturate_on_this_cpu(tmp_path):
+def test_portable_int8_weights_do_not_saturate_on_this_cpu(tmp_path, pose_graph):
     """All weights positive and alike, so every pair of u8 x s8 products reaches 2 x 255 x 127 =
     64,770 > 32,767 on inputs near the calibrated maximum."""
     rng = np.random.default_rng(0)
     fp32 = tmp_path / "m.onnx"
-    _conv_model(fp32, 0.9 + 0.1 * rng.random((32, 3, 1, 1)), np.zeros(32),
+    _conv_model(pose_graph, fp32, 0.9 + 0.1 * rng.random((32, 3, 1, 1)), np.zeros(32),
                 (0.9 + 0.1 * rng.random((12, 32, 1, 1))) / 32)
     calib = rng.random((16, 3, SIZE, SIZE)).astype(np.float32)
     calib[:4] = 0.95 + 0.05 * calib[:4]  # crops like the test input, so its range is calibrated
@@ -79,7 +61,7 @@ def test_portable_int8_weights_do_not_saturate_on_this_cpu(tmp_path):
     assert err < 0.02, f"int8 output {err:.1%} off the fp32 one: the int16 pair sums saturated"
 
 
-def test_a_channel_with_tiny_weights_keeps_its_bias(tmp_path):
+def test_a_channel_with_tiny_weights_keeps_its_bias(tmp_path, pose_graph):
     """Bias scale = input scale x weight scale, so a channel whose weights are ~0 would clip a
     large bias to int32 (the stage 4 edge model read a bias of -5.9 back as -0.76); its weight
     scale is widened until the bias fits."""
@@ -89,7 +71,7 @@ def test_a_channel_with_tiny_weights_keeps_its_bias(tmp_path):
     b1 = np.zeros(8)
     b1[0] = 5.0
     fp32 = tmp_path / "m.onnx"
-    _conv_model(fp32, w1, b1, rng.random((12, 8, 1, 1)))
+    _conv_model(pose_graph, fp32, w1, b1, rng.random((12, 8, 1, 1)))
     calib = rng.random((16, 3, SIZE, SIZE)).astype(np.float32)
     res = quantize_int8(fp32, tmp_path / "m.int8.onnx", calib, np.zeros(16, np.int64), exclude=[])
     inits = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(res.path)).graph.initializer}

@@ -1,0 +1,132 @@
+"""GPTQ weight rounding: the layer's output error, not each weight's, is what it minimises."""
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from export.gptq import conv_patches, gptq_round
+from export.quantize import quantize_int8
+from runtime.errors import PoselectrError
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
+
+SIZE = 16
+
+
+def _output_error(w, q, s, zp, h):
+    d = w - (q - zp[:, None]) * s[:, None]
+    return float(np.einsum("ok,km,om->", d, h, d)) if h.ndim == 2 else float(np.einsum("ok,okm,om->", d, h, d))
+
+
+def _correlated_inputs(rng, k, n=4000):
+    """Inputs like neighbouring pixels: a shared part plus a little of their own, mean > 0."""
+    common = rng.normal(size=(n, 1))
+    return 0.5 + common + 0.1 * rng.normal(size=(n, k))
+
+
+def test_gptq_lowers_the_output_error_of_correlated_inputs():
+    rng = np.random.default_rng(0)
+    x = _correlated_inputs(rng, 27)
+    h = x.T @ x / len(x)
+    w = rng.normal(size=(16, 27)) * 0.1
+    s = np.abs(w).max(axis=1) / 127
+    zp = np.zeros(16)
+    nearest = np.clip(np.round(w / s[:, None]), -127, 127)
+    q = gptq_round(w, h, s, zp, -127, 127)
+    assert q.min() >= -127 and q.max() <= 127
+    assert _output_error(w, q, s, zp, h) < 0.3 * _output_error(w, nearest, s, zp, h)
+
+
+def test_gptq_with_uncorrelated_inputs_is_nearest_rounding():
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=(8, 9))
+    s = np.abs(w).max(axis=1) / 127
+    zp = np.full(8, 128.0)
+    q = gptq_round(w, np.diag(rng.uniform(0.5, 2.0, 9)), s, zp, 1, 255)
+    np.testing.assert_array_equal(q, np.clip(np.round(w / s[:, None]) + 128, 1, 255))
+
+
+def test_gptq_per_channel_hessians_and_the_range_are_kept():
+    """A depthwise conv: each channel its own inputs; integers stay in the quantizer's range."""
+    rng = np.random.default_rng(2)
+    hs = np.stack([(lambda x: x.T @ x / len(x))(_correlated_inputs(rng, 9, 500)) for _ in range(6)])
+    w = rng.normal(size=(6, 9))
+    s = np.abs(w).max(axis=1) / 63  # 7-bit weights
+    zp = np.zeros(6)
+    q = gptq_round(w, hs, s, zp, -63, 63)
+    assert q.min() >= -63 and q.max() <= 63
+    nearest = np.clip(np.round(w / s[:, None]), -63, 63)
+    assert _output_error(w, q, s, zp, hs) < _output_error(w, nearest, s, zp, hs)
+
+
+def test_conv_patches_are_what_the_conv_multiplies():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, 3, 9, 9)).astype(np.float32)
+    w = rng.normal(size=(4, 3, 3, 3)).astype(np.float32)
+    node = helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 0, 1, 2], strides=[2, 2])
+    graph = helper.make_graph([node], "c", [helper.make_tensor_value_info("x", TensorProto.FLOAT, x.shape)],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+                              [numpy_helper.from_array(w, "w")])
+    y = ort.InferenceSession(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+                             .SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    cols = conv_patches(x, node, (3, 3))  # (C, 9, N*Ho*Wo)
+    mine = w.reshape(4, -1) @ cols.reshape(27, -1)
+    np.testing.assert_allclose(mine.reshape(4, 2, *y.shape[2:]).transpose(1, 0, 2, 3), y, atol=1e-4)
+
+
+def _smooth_conv_model(write, path, rng):
+    """image (N,3,16,16) -> 3x3 conv (16) -> Relu -> 3x3 conv (12) -> mean -> (N,12): a stem."""
+    w1 = rng.normal(size=(16, 3, 3, 3)) * 0.3
+    w2 = rng.normal(size=(12, 16, 3, 3)) * 0.1
+    nodes = [
+        helper.make_node("Conv", [INPUT_IMAGE, "w1", "b1"], ["c1"], name="conv1", pads=[1, 1, 1, 1]),
+        helper.make_node("Relu", ["c1"], ["r1"], name="relu1"),
+        helper.make_node("Conv", ["r1", "w2"], ["c2"], name="conv2", pads=[1, 1, 1, 1]),
+        helper.make_node("ReduceMean", ["c2"], ["g"], name="pool", axes=[2, 3], keepdims=0),
+    ]
+    write(path, nodes, "g", [numpy_helper.from_array(w1.astype(np.float32), "w1"),
+                             numpy_helper.from_array(np.full(16, 0.1, np.float32), "b1"),
+                             numpy_helper.from_array(w2.astype(np.float32), "w2")], SIZE)
+
+
+def _images(rng, n):
+    """Smooth images (neighbouring pixels alike), as photos are."""
+    coarse = rng.normal(size=(n, 3, 5, 5))
+    up = np.kron(coarse, np.ones((1, 1, 4, 4)))[:, :, :SIZE, :SIZE]
+    return (up + 0.05 * rng.normal(size=up.shape)).astype(np.float32)
+
+
+def _run(path, x):
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return sess.run(None, {INPUT_IMAGE: x, INPUT_OBJECT: np.zeros(len(x), np.int64)})[0]
+
+
+def test_gptq_int8_file_is_closer_to_fp32_on_held_out_images(tmp_path, pose_graph):
+    rng = np.random.default_rng(0)
+    fp32 = tmp_path / "m.onnx"
+    _smooth_conv_model(pose_graph, fp32, rng)
+    calib, held_out = _images(rng, 64), _images(rng, 32)
+    idx = np.zeros(64, np.int64)
+    files = {r: quantize_int8(fp32, tmp_path / f"{r}.int8.onnx", calib, idx, exclude=[], rounding=r).path
+             for r in ("nearest", "gptq")}
+    ref = _run(fp32, held_out)
+    err = {r: float(np.mean((_run(p, held_out) - ref) ** 2)) for r, p in files.items()}
+    assert err["gptq"] < 0.8 * err["nearest"], err
+    q = {r: {t.name: numpy_helper.to_array(t) for t in onnx.load(str(p)).graph.initializer}
+         for r, p in files.items()}
+    # the grid is the quantizer's: same scales and zero points, integers moved only a little
+    assert q["gptq"].keys() == q["nearest"].keys()
+    for name in q["gptq"]:
+        if not name.endswith("_quantized"):
+            np.testing.assert_array_equal(q["gptq"][name], q["nearest"][name])
+    moved = np.abs(q["gptq"]["w1_quantized"].astype(int) - q["nearest"]["w1_quantized"].astype(int))
+    assert 0 < moved.max() <= 8
+
+
+def test_an_unknown_rounding_is_refused(tmp_path, pose_graph):
+    rng = np.random.default_rng(0)
+    fp32 = tmp_path / "m.onnx"
+    _smooth_conv_model(pose_graph, fp32, rng)
+    with pytest.raises(PoselectrError, match="unknown int8 weight rounding 'stochastic'; use gptq or nearest"):
+        quantize_int8(fp32, tmp_path / "x.onnx", _images(rng, 4), np.zeros(4, np.int64), rounding="stochastic")
