@@ -34,8 +34,13 @@
 #      epochs: validation 57.1% after its first epoch, 58.7% at best (epoch 12). Stages 5 and 6
 #      were checked on a separate 6,597-crop validation root before the test split was run
 #      (docs/RESULTS.md, "The shipped edge model, Dec 20": stages 8 and 9 there).
+# Then no training: `poselectr fit-depth` fits each object's off-axis depth bias (log z error =
+# c0 + c1 |r|^2 in the estimated ray) on the separate validation root data/synth_val (2,200
+# images of their own scenes, never the test split) into the checkpoint, whose exports carry it
+# (docs/RESULTS.md, "An off-axis depth correction fitted on validation scenes").
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
-# with or without VNNI and on ARM; minmax over 256 validation crops.
+# with or without VNNI and on ARM; minmax over 256 validation crops; the convolutions' weights
+# rounded by GPTQ and the residual adds in float (the export defaults since Dec 21).
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
 # the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%
 # interval of about +-1.5 points, wider than the 1-point gate; on the whole split it is
@@ -65,9 +70,12 @@ $P train --data data/synth --preset edge --input-size 160 --online 9600 --epochs
 $P train --data data/synth --preset edge --input-size 160 --online 9600 --epochs 12 --steps-per-epoch 300 \
   --lr 5e-5 --lr-decay 0.9 --patience 0 --workers 1 --threads 2 --val-limit 600 --fine-features \
   --init runs/edge8/best.pt --seed 9 --ema 0.999 --time-budget 100 --out runs/edge9 ${RESUME:+--resume}
-$P eval --checkpoint runs/edge9/best.pt --data data/synth --split test --out runs/edge9/eval
+[ -f data/synth_val/synth_info.json ] || $P synth --preset benchmark --train-images 2200 --test-images 0 \
+  --seed 11 --out data/synth_val --workers 2
+$P fit-depth --checkpoint runs/edge9/best.pt --data data/synth_val --split train --out runs/edge9/best.depth.pt
+$P eval --checkpoint runs/edge9/best.depth.pt --data data/synth --split test --out runs/edge9/eval
 mkdir -p poselectr/assets
-cp runs/edge9/best.pt poselectr/assets/edge.pt
+cp runs/edge9/best.depth.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
   --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}" \
   --models data/synth

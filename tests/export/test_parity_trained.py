@@ -55,12 +55,13 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     assert fp32["add_mm_max"] < 0.01, fp32
     assert int8["accuracy_change"] >= -1.0, int8["accuracy_change"]
     assert rc == 0 and report["passed"]
-    # The shipped model is the 160-px one of Dec 20 (59.9% on the benchmark test split; the Dec 18
-    # one read 56.8% on these crops, the Dec 17 model 52.2%; the Dec 16 one, 42.7% on the test
-    # split, or an untrained one would fail).
+    # The shipped model is the 160-px one of Dec 20 with the depth correction of Dec 21 (62.9% on
+    # the benchmark test split; the Dec 18 one read 56.8% on these crops, the Dec 17 model 52.2%;
+    # the Dec 16 one, 42.7% on the test split, or an untrained one would fail).
     assert b["pytorch"]["mean_accuracy"] >= 54.0, b["pytorch"]["mean_accuracy"]
-    # and its int8 file drifts ~3.1 mm with portable weights on an AVX2 host (the Dec 17 file's
-    # int8 weights saturated there: 9.8 mm; the Dec 15 stage-1 file read 4.8 mm; the goal is 1 mm)
+    # and its int8 file (GPTQ rounding) drifts 2.1 mm on the test split on an AVX2 host, where
+    # nearest rounding read 3.1 (the Dec 17 file's int8 weights saturated there: 9.8 mm; the
+    # Dec 15 stage-1 file read 4.8 mm; the goal is 1 mm)
     assert int8["drift"]["all"]["add_mm_mean"] < 4.0, int8["drift"]["all"]
 
 
