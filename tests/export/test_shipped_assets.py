@@ -26,6 +26,8 @@ def test_a_shipped_int8_file_carries_its_checkpoints_objects_and_depth_correctio
     assert [o.depth_correction for o in meta.objects] == [o.depth_correction for o in ours]
     assert ModelConfig(**meta.model_config) == ckpt["config_obj"].model
     assert meta.precision == "int8"
+    # the outlines the tracker centres its boxes on (`run --track`), in both files since Dec 21
+    assert all(len(o.outline) >= 4 for o in meta.objects), [len(o.outline) for o in meta.objects]
     if name == "lmo":  # BOP's LM-O ids, with the real dataset's symmetries; corrected since Dec 21
         assert [o.obj_id for o in ours] == [1, 5, 6, 8, 9, 10, 11, 12]
         assert [o.symmetric for o in ours] == [False] * 5 + [True, True, False]
