@@ -97,7 +97,7 @@ def quantize_with_accuracy_control(
     exclude = list(default_float_nodes(fp32_path))
     res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
                         reduce_range=reduce_range, weights=weights, geometry=geometry,
-                            rounding=rounding, float_adds=float_adds)
+                        rounding=rounding, float_adds=float_adds)
     acc = evaluate(out_path)
     trials = [{"excluded": len(exclude), "accuracy": acc}]
     fell_back: list[str] = []

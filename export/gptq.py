@@ -7,11 +7,11 @@ Quantization) rounds the weights of a layer one input at a time and moves the we
 rounded to compensate, minimising the layer's output error over its calibration inputs X,
 ||W X - W_q X||^2, with the Hessian H = X X^T.
 
-Measured on the trained edge model (160 px, the int8 file of Dec 20, 1,500 validation crops of
-data/synth_val; docs/RESULTS.md): the weights' nearest rounding alone (activations float) drifts
-2.4 mm mean ADD from fp32, 1.8 mm of it the stem's 27 weights per channel and 2.8 mm the depthwise
-convs' 9 or 25; the whole int8 file drifts 3.1 mm, and 2.1 mm with GPTQ on its convolutions. The
-activations' own quantization (2.0 mm) is what is left.
+Measured on the trained edge model (160 px, the int8 file of Dec 20, validation crops of
+data/synth_val; docs/RESULTS.md), as mean ADD drift from fp32: the weights' nearest rounding alone
+(activations float) 2.4 mm; in separate runs, the stem's weights alone (27 per channel) 1.8 mm and
+the depthwise convs' alone (9 or 25) 2.8 mm. The whole int8 file drifts 3.1 mm, and 2.1 mm with
+GPTQ on its convolutions; the activations' own quantization (2.0 mm alone) is most of what is left.
 
 Only the grid's integers change: the scales and zero points the quantizer chose stay, and no
 integer leaves the range the quantizer used for that tensor, so the file runs on the same kernels
@@ -126,14 +126,23 @@ class _Layer:
         self.count += cols.shape[-1]
 
 
-def _layers(fp32: onnx.ModelProto, names: set[str]) -> list[_Layer]:
+def _layers(fp32: onnx.ModelProto, weights: set[str]) -> list[_Layer]:
+    """The fp32 graph's 2-D Convs whose weight initializer is in `weights`, each used once."""
     inits = {t.name: t for t in fp32.graph.initializer}
+    uses: dict[str, int] = {}
+    for n in fp32.graph.node:
+        for name in n.input:
+            uses[name] = uses.get(name, 0) + 1
     layers = []
     for n in fp32.graph.node:
-        if n.op_type != "Conv" or n.name not in names or len(n.input) < 2 or n.input[1] not in inits:
+        if n.op_type != "Conv" or len(n.input) < 2 or n.input[1] not in weights or n.input[1] not in inits:
             continue
+        attrs = {a.name: a for a in n.attribute}
+        auto_pad = attrs["auto_pad"].s if "auto_pad" in attrs else b"NOTSET"
+        if uses[n.input[1]] > 1 or auto_pad not in (b"", b"NOTSET"):
+            continue  # a shared weight, or padding this module does not model: nearest rounding stays
         w = numpy_helper.to_array(inits[n.input[1]])
-        group = next((a.i for a in n.attribute if a.name == "group"), 1)
+        group = attrs["group"].i if "group" in attrs else 1
         if w.ndim != 4 or group not in (1, w.shape[0]) or (group > 1 and w.shape[1] != 1):
             continue  # 1-D or partly grouped convs: none in these models; nearest rounding stays
         layers.append(_Layer(n, w.astype(np.float64), depthwise=group > 1))
@@ -163,23 +172,30 @@ def round_conv_weights(proto: onnx.ModelProto, fp32: onnx.ModelProto, feeds: Ite
 
     Args:
         proto: the QDQ int8 model (ONNX Runtime's quantizer output: DequantizeLinear(W_q) -> Conv).
-        fp32: the graph it was quantized from (same node names): its float weights and inputs.
+        fp32: the graph it was quantized from (same initializer names): its float weights and
+            the convs' inputs.
         feeds: calibration feeds (dicts of input arrays) for the fp32 graph.
 
     Returns:
-        The number of layers re-rounded.
+        The number of layers re-rounded (2-D convs with their own weight; others keep nearest
+        rounding).
     """
     inits = {t.name: t for t in proto.graph.initializer}
     dq_of = {n.output[0]: n for n in proto.graph.node if n.op_type == "DequantizeLinear"}
-    weight_dq = {n.name: dq_of[n.input[1]] for n in proto.graph.node
-                 if n.op_type == "Conv" and len(n.input) > 1 and n.input[1] in dq_of
-                 and dq_of[n.input[1]].input[0] in inits}
+    # the quantizer names a weight W's integers W_quantized: that links the two graphs' convs
+    weight_dq = {}
+    for n in proto.graph.node:
+        dq = dq_of.get(n.input[1]) if n.op_type == "Conv" and len(n.input) > 1 else None
+        if (dq is not None and dq.input[0] in inits and dq.input[0].endswith("_quantized")
+                and dq.input[1] in inits and (len(dq.input) < 3 or not dq.input[2] or dq.input[2] in inits)):
+            weight_dq[dq.input[0].removesuffix("_quantized")] = dq
     layers = _layers(fp32, set(weight_dq))
     if not layers:
         return 0
     collect_hessians(fp32, layers, feeds)
+    rounded = 0
     for layer in layers:
-        dq = weight_dq[layer.node.name]
+        dq = weight_dq[layer.node.input[1]]
         q_t = inits[dq.input[0]]
         q_old = numpy_helper.to_array(q_t)
         if q_old.shape != layer.weight.shape:
@@ -196,4 +212,5 @@ def round_conv_weights(proto: onnx.ModelProto, fp32: onnx.ModelProto, feeds: Ite
         hessian = layer.hessian / max(layer.count, 1)
         q = gptq_round(layer.weight.reshape(out, -1), hessian, scale, zp, lo, hi, damping)
         q_t.CopyFrom(numpy_helper.from_array(q.reshape(q_old.shape).astype(q_old.dtype), q_t.name))
-    return len(layers)
+        rounded += 1
+    return rounded

@@ -176,7 +176,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         rounding: "gptq" (default): the convolutions' int8 weights rounded to minimise their
             output error on the calibration crops (export/gptq.py; the edge model's drift 3.1 ->
             2.1 mm); "nearest": each weight to its nearest grid point, ONNX Runtime's own.
-        float_adds: add quantized activations in float (`adds_in_float`), so the file computes
+        float_adds: add quantized activations in float (`adds_in_float`), so those adds compute
             the same on every CPU; False leaves them to ONNX Runtime's QLinearAdd fusion.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -254,8 +254,10 @@ def adds_in_float(proto: onnx.ModelProto) -> int:
     tensor before it bit for bit equal, and the blocks after it spread it to a 1.08 mm pose
     drift between them (200 validation crops; docs/RESULTS.md). Its QDQ fusion does not match
     Sum, the same addition, so the residual adds run in float (IEEE: the same on every CPU) and
-    are requantized once after: drift between the CPUs 0.64 mm, at the cost of the float adds
-    of tensors of at most 40 x 40 x 24 values.
+    are requantized once after. The edge model's backbone is then bit-identical on the two CPUs
+    (the first difference moves to the attention's QGemm) and their drift 0.64 mm, at the cost of
+    float adds of tensors of at most 40 x 40 x 24 values there (not measured on ResNet presets,
+    whose residual tensors are larger).
     """
     inits = {t.name for t in proto.graph.initializer}
     dequantized = {n.output[0] for n in proto.graph.node

@@ -460,6 +460,22 @@ MUTANTS: list[Mutant] = [
         "the residual adds are fused into QLinearAdd, which rounds differently on ARM and x86-64",
     ),
     Mutant(
+        "gptq-uses-the-dtype-range",
+        "export/gptq.py",
+        "        lo, hi = np.maximum(zp - reach, info.min), np.minimum(zp + reach, info.max)",
+        "        lo, hi = np.full(out, float(info.min)), np.full(out, float(info.max))",
+        ["tests/export/test_gptq.py"],
+        "GPTQ writes integers outside the quantizer's range: 7-bit weights leave 7 bits",
+    ),
+    Mutant(
+        "gptq-depthwise-shares-one-hessian",
+        "export/gptq.py",
+        "    h = np.broadcast_to(h, (out, k, k)).copy() if h.ndim == 3 else h[None].copy()",
+        "    h = np.broadcast_to(h[:1], (out, k, k)).copy() if h.ndim == 3 else h[None].copy()",
+        ["tests/export/test_gptq.py"],
+        "every depthwise channel is rounded with the first channel's input statistics",
+    ),
+    Mutant(
         "eval-misses-ignored",
         "poselectr/evaluate.py",
         "missed = np.full(misses.get(obj_id, 0), np.inf)",

@@ -35,8 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "fp32 instead of 3.1); nearest: each weight to its nearest grid point")
     p.add_argument("--int8-adds", default="float", choices=["float", "fused"],
                    help="float (default): the residual adds of quantized activations run in float, "
-                        "so the int8 file computes the same on x86-64 and ARM; fused: left to ONNX "
-                        "Runtime's QLinearAdd, whose rounding differs between the two")
+                        "so they compute the same on x86-64 and ARM; fused: left to ONNX Runtime's "
+                        "QLinearAdd, whose rounding differs between the two")
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "
                         "on --val-data is within P points")

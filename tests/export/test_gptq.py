@@ -60,6 +60,25 @@ def test_gptq_per_channel_hessians_and_the_range_are_kept():
     assert _output_error(w, q, s, zp, hs) < _output_error(w, nearest, s, zp, hs)
 
 
+def test_gptq_rounds_each_depthwise_channel_with_its_own_hessian():
+    """Row i of a per-row (depthwise) call is the single-row call with H_i, whatever the others."""
+    rng = np.random.default_rng(4)
+    hs = []
+    for _ in range(5):  # each channel's inputs correlated in its own way
+        mix = rng.normal(size=(9, 9)) * rng.uniform(0.1, 3.0, size=9)
+        x = rng.normal(size=(300, 9)) @ mix + rng.uniform(-1, 1)
+        hs.append(x.T @ x / len(x))
+    hs = np.stack(hs)
+    w = rng.normal(size=(5, 9))
+    s = np.abs(w).max(axis=1) / 127
+    zp = np.zeros(5)
+    q = gptq_round(w, hs, s, zp, -127, 127)
+    for i in range(5):
+        np.testing.assert_array_equal(q[i], gptq_round(w[i:i + 1], hs[i], s[i:i + 1], zp[i:i + 1], -127, 127)[0])
+    # and the channels' Hessians are not interchangeable: the reversed stack rounds differently
+    assert (q != gptq_round(w, hs[::-1], s, zp, -127, 127)).any()
+
+
 def test_conv_patches_are_what_the_conv_multiplies():
     rng = np.random.default_rng(3)
     x = rng.normal(size=(2, 3, 9, 9)).astype(np.float32)
@@ -88,6 +107,25 @@ def _smooth_conv_model(write, path, rng):
     write(path, nodes, "g", [numpy_helper.from_array(w1.astype(np.float32), "w1"),
                              numpy_helper.from_array(np.full(16, 0.1, np.float32), "b1"),
                              numpy_helper.from_array(w2.astype(np.float32), "w2")], SIZE)
+
+
+def _depthwise_model(write, path, rng):
+    """image -> 3x3 conv (8) -> Relu -> 3x3 depthwise, stride 2 -> Relu -> 3x3 conv dilated 2 (12)
+    -> mean: Lite0's depthwise convs and the paper preset's dilated ones."""
+    w1 = rng.normal(size=(8, 3, 3, 3)) * 0.3
+    wd = rng.normal(size=(8, 1, 3, 3)) * 0.5
+    w2 = rng.normal(size=(12, 8, 3, 3)) * 0.1
+    nodes = [
+        helper.make_node("Conv", [INPUT_IMAGE, "w1"], ["c1"], name="conv1", pads=[1, 1, 1, 1]),
+        helper.make_node("Relu", ["c1"], ["r1"], name="relu1"),
+        helper.make_node("Conv", ["r1", "wd"], ["cd"], name="depthwise", group=8, strides=[2, 2],
+                         pads=[1, 1, 1, 1]),
+        helper.make_node("Relu", ["cd"], ["rd"], name="relud"),
+        helper.make_node("Conv", ["rd", "w2"], ["c2"], name="dilated", dilations=[2, 2], pads=[2, 2, 2, 2]),
+        helper.make_node("ReduceMean", ["c2"], ["g"], name="pool", axes=[2, 3], keepdims=0),
+    ]
+    write(path, nodes, "g", [numpy_helper.from_array(a.astype(np.float32), n)
+                             for n, a in (("w1", w1), ("wd", wd), ("w2", w2))], SIZE)
 
 
 def _images(rng, n):
@@ -130,3 +168,27 @@ def test_an_unknown_rounding_is_refused(tmp_path, pose_graph):
     _smooth_conv_model(pose_graph, fp32, rng)
     with pytest.raises(PoselectrError, match="unknown int8 weight rounding 'stochastic'; use gptq or nearest"):
         quantize_int8(fp32, tmp_path / "x.onnx", _images(rng, 4), np.zeros(4, np.int64), rounding="stochastic")
+
+
+def _initializers(path):
+    return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+
+
+def test_gptq_on_depthwise_and_dilated_convs_and_7_bit_weights(tmp_path, pose_graph):
+    rng = np.random.default_rng(1)
+    fp32 = tmp_path / "m.onnx"
+    _depthwise_model(pose_graph, fp32, rng)
+    calib, held_out = _images(rng, 64), _images(rng, 32)
+    idx = np.zeros(64, np.int64)
+    ref = _run(fp32, held_out)
+    for reduce_range in (False, True):
+        files = {r: quantize_int8(fp32, tmp_path / f"{r}{reduce_range}.int8.onnx", calib, idx, exclude=[],
+                                  rounding=r, reduce_range=reduce_range, weights="s8").path
+                 for r in ("nearest", "gptq")}
+        err = {r: float(np.mean((_run(p, held_out) - ref) ** 2)) for r, p in files.items()}
+        assert err["gptq"] < 0.9 * err["nearest"], (reduce_range, err)
+        near, gptq = _initializers(files["nearest"]), _initializers(files["gptq"])
+        for w in ("w1", "wd", "w2"):  # every conv re-rounded, none outside the quantizer's range
+            q, qn = gptq[f"{w}_quantized"].astype(int), near[f"{w}_quantized"].astype(int)
+            assert (q != qn).any(), w
+            assert np.abs(q).max() <= np.abs(qn).max() <= (64 if reduce_range else 127), w

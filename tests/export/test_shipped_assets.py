@@ -32,3 +32,17 @@ def test_a_shipped_int8_file_carries_its_checkpoints_objects_and_depth_correctio
         assert [o.obj_id for o in ours] == [1, 5, 6, 8, 9, 10, 11, 12]
         assert [o.symmetric for o in ours] == [False] * 5 + [True, True, False]
         assert all(len(o.depth_correction) == 2 for o in ours)
+
+
+@pytest.mark.parametrize("name", ["edge", "lmo"])
+def test_a_shipped_int8_file_adds_its_residuals_in_float(name):
+    """ONNX Runtime's QLinearAdd rounds differently on ARM and x86-64; the shipped files keep
+    their residual adds out of it (export's `--int8-adds float`, Dec 21)."""
+    import onnx
+
+    g = onnx.load(str(ASSETS / f"{name}.int8.onnx")).graph
+    inits = {t.name for t in g.initializer}
+    dequantized = {n.output[0] for n in g.node if n.op_type == "DequantizeLinear" and n.input[0] not in inits}
+    fused = [n.name for n in g.node if n.op_type == "Add" and all(i in dequantized for i in n.input)]
+    assert not fused, fused
+    assert sum(n.op_type == "Sum" for n in g.node) >= 6  # Lite0's residual adds
