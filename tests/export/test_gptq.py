@@ -140,19 +140,27 @@ def _run(path, x):
     return sess.run(None, {INPUT_IMAGE: x, INPUT_OBJECT: np.zeros(len(x), np.int64)})[0]
 
 
+def _both_roundings(fp32, tmp_path, rng, tag="", **options):
+    """({rounding: int8 file}, {rounding: mean squared output error vs fp32 on held-out images})."""
+    calib, held_out = _images(rng, 64), _images(rng, 32)
+    files = {r: quantize_int8(fp32, tmp_path / f"{r}{tag}.int8.onnx", calib, np.zeros(64, np.int64),
+                              exclude=[], rounding=r, **options).path
+             for r in ("nearest", "gptq")}
+    ref = _run(fp32, held_out)
+    return files, {r: float(np.mean((_run(p, held_out) - ref) ** 2)) for r, p in files.items()}
+
+
+def _initializers(path):
+    return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+
+
 def test_gptq_int8_file_is_closer_to_fp32_on_held_out_images(tmp_path, pose_graph):
     rng = np.random.default_rng(0)
     fp32 = tmp_path / "m.onnx"
     _smooth_conv_model(pose_graph, fp32, rng)
-    calib, held_out = _images(rng, 64), _images(rng, 32)
-    idx = np.zeros(64, np.int64)
-    files = {r: quantize_int8(fp32, tmp_path / f"{r}.int8.onnx", calib, idx, exclude=[], rounding=r).path
-             for r in ("nearest", "gptq")}
-    ref = _run(fp32, held_out)
-    err = {r: float(np.mean((_run(p, held_out) - ref) ** 2)) for r, p in files.items()}
+    files, err = _both_roundings(fp32, tmp_path, rng)
     assert err["gptq"] < 0.8 * err["nearest"], err
-    q = {r: {t.name: numpy_helper.to_array(t) for t in onnx.load(str(p)).graph.initializer}
-         for r, p in files.items()}
+    q = {r: _initializers(p) for r, p in files.items()}
     # the grid is the quantizer's: same scales and zero points, integers moved only a little
     assert q["gptq"].keys() == q["nearest"].keys()
     for name in q["gptq"]:
@@ -170,25 +178,19 @@ def test_an_unknown_rounding_is_refused(tmp_path, pose_graph):
         quantize_int8(fp32, tmp_path / "x.onnx", _images(rng, 4), np.zeros(4, np.int64), rounding="stochastic")
 
 
-def _initializers(path):
-    return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
-
-
-def test_gptq_on_depthwise_and_dilated_convs_and_7_bit_weights(tmp_path, pose_graph):
-    rng = np.random.default_rng(1)
+@pytest.mark.parametrize("options", [{}, {"reduce_range": True, "weights": "s8"}],
+                         ids=["portable-8-bit", "s8-7-bit"])
+def test_gptq_on_depthwise_and_dilated_convs(tmp_path, pose_graph, options):
+    """Lite0's depthwise convs and dilated convs re-rounded through quantize_int8, and no integer
+    outside the range the quantizer used (7-bit weights stay 7-bit). int8 weights only where they
+    cannot saturate on AVX2-only CPUs: 7-bit, and the depthwise conv's own int32 kernel."""
     fp32 = tmp_path / "m.onnx"
-    _depthwise_model(pose_graph, fp32, rng)
-    calib, held_out = _images(rng, 64), _images(rng, 32)
-    idx = np.zeros(64, np.int64)
-    ref = _run(fp32, held_out)
-    for reduce_range in (False, True):
-        files = {r: quantize_int8(fp32, tmp_path / f"{r}{reduce_range}.int8.onnx", calib, idx, exclude=[],
-                                  rounding=r, reduce_range=reduce_range, weights="s8").path
-                 for r in ("nearest", "gptq")}
-        err = {r: float(np.mean((_run(p, held_out) - ref) ** 2)) for r, p in files.items()}
-        assert err["gptq"] < 0.9 * err["nearest"], (reduce_range, err)
-        near, gptq = _initializers(files["nearest"]), _initializers(files["gptq"])
-        for w in ("w1", "wd", "w2"):  # every conv re-rounded, none outside the quantizer's range
-            q, qn = gptq[f"{w}_quantized"].astype(int), near[f"{w}_quantized"].astype(int)
-            assert (q != qn).any(), w
-            assert np.abs(q).max() <= np.abs(qn).max() <= (64 if reduce_range else 127), w
+    _depthwise_model(pose_graph, fp32, np.random.default_rng(1))
+    files, err = _both_roundings(fp32, tmp_path, np.random.default_rng(1), **options)
+    assert err["gptq"] < 0.9 * err["nearest"], err
+    near, gptq = _initializers(files["nearest"]), _initializers(files["gptq"])
+    for w in ("w1", "wd", "w2"):
+        zp = near[f"{w}_zero_point"].astype(int).reshape(-1, 1, 1, 1)
+        q, qn = gptq[f"{w}_quantized"].astype(int) - zp, near[f"{w}_quantized"].astype(int) - zp
+        assert (q != qn).any(), f"{w} was not re-rounded"
+        assert np.abs(q).max() <= np.abs(qn).max() <= (64 if options else 128), w
