@@ -55,14 +55,16 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
                      op_types: tuple[str, ...] | list[str] | None = None,
                      exclude: list[str] | None = None, per_channel: bool = True,
                      extra: dict | None = None, activation: str = "QUInt8", weights: str = "portable",
-                     reduce_range: bool = False, rounding: str = "gptq", float_adds: bool = True) -> Path:
+                     reduce_range: bool = False, rounding: str = "gptq", float_adds: bool = True,
+                     float_boundaries: bool = True) -> Path:
     """export/quantize.py's recipe (QDQ, MinMax, u8 activations, portable per-channel weights,
     its default float nodes) with the given options changed: `quantize_int8` with those options."""
     from export.quantize import quantize_int8
 
     quantize_int8(fp32, out, images, obj_index, exclude=exclude, per_channel=per_channel,
                   activation_type=activation, op_types=op_types, extra_options=extra, weights=weights,
-                  reduce_range=reduce_range, rounding=rounding, float_adds=float_adds)
+                  reduce_range=reduce_range, rounding=rounding, float_adds=float_adds,
+                  float_boundaries=float_boundaries)
     return out
 
 
@@ -114,8 +116,12 @@ def variants(fp32: Path) -> dict[str, dict]:
                                     "nearest; the export before Dec 21)", "kwargs": {"rounding": "nearest"}},
         "fused-adds": {"doc": "residual adds left to ONNX Runtime's QLinearAdd (--int8-adds fused; "
                               "the export before Dec 21)", "kwargs": {"float_adds": False}},
-        "dec20-recipe": {"doc": "nearest rounding and fused adds: the recipe of docs/BENCHMARKS.md's "
-                                "tables", "kwargs": {"rounding": "nearest", "float_adds": False}},
+        "quantized-boundaries": {"doc": "the image input and the Gemm/MatMul outputs only float ops "
+                                        "read quantized too (--int8-boundaries quantized; the export "
+                                        "before Dec 21, afternoon)", "kwargs": {"float_boundaries": False}},
+        "dec20-recipe": {"doc": "nearest rounding, fused adds, quantized boundaries: the recipe of "
+                                "docs/BENCHMARKS.md's tables",
+                         "kwargs": {"rounding": "nearest", "float_adds": False, "float_boundaries": False}},
         "more-ops": {"doc": "Add/MaxPool/Concat/shape ops quantized too (fewer float islands, "
                             "more QDQ fusion)", "kwargs": {"op_types": ops + MORE_OPS}},
     }

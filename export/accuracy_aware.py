@@ -90,6 +90,7 @@ def quantize_with_accuracy_control(
     evaluate: Evaluator, max_drop: float, method: str = "minmax", step: int = 2,
     max_trials: int = 12, reduce_range: bool = False, weights: str = "portable",
     geometry: np.ndarray | None = None, rounding: str = "gptq", float_adds: bool = True,
+    float_boundaries: bool = True,
 ) -> AccuracyAwareResult:
     """See module doc. `max_drop` in accuracy points (percent); `geometry`: the calibration
     crops' (N, 3) geometry, for a model that reads it."""
@@ -97,7 +98,8 @@ def quantize_with_accuracy_control(
     exclude = list(default_float_nodes(fp32_path))
     res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
                         reduce_range=reduce_range, weights=weights, geometry=geometry,
-                        rounding=rounding, float_adds=float_adds)
+                        rounding=rounding, float_adds=float_adds,
+                        float_boundaries=float_boundaries)
     acc = evaluate(out_path)
     trials = [{"excluded": len(exclude), "accuracy": acc}]
     fell_back: list[str] = []
@@ -113,7 +115,8 @@ def quantize_with_accuracy_control(
         exclude += batch
         res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
                             reduce_range=reduce_range, weights=weights, geometry=geometry,
-                            rounding=rounding, float_adds=float_adds)
+                            rounding=rounding, float_adds=float_adds,
+                        float_boundaries=float_boundaries)
         acc = evaluate(out_path)
         trials.append({"excluded": len(exclude), "accuracy": acc, "fell_back": batch})
     return AccuracyAwareResult(res, fp32_acc, acc, fell_back, trials)

@@ -460,6 +460,22 @@ MUTANTS: list[Mutant] = [
         "the residual adds are fused into QLinearAdd, which rounds differently on ARM and x86-64",
     ),
     Mutant(
+        "int8-boundaries-requantized",
+        "export/quantize.py",
+        "            boundaries_in_float(proto)",
+        "            (lambda p: 0)(proto)",
+        ["tests/export/test_int8_boundaries.py"],
+        "the image and the Gemm outputs GELU reads are rounded to 8 bits for float ops",
+    ),
+    Mutant(
+        "int8-boundaries-through-reshapes-ignored",
+        "export/quantize.py",
+        "            if r.op_type in _DATA_MOVEMENT and r.input[0] == tensor",
+        "            if False and r.input[0] == tensor",
+        ["tests/export/test_int8_boundaries.py"],
+        "a Gemm output an int8 product reads through a reshape loses its quantization: that product runs float",
+    ),
+    Mutant(
         "gptq-uses-the-dtype-range",
         "export/gptq.py",
         "        lo, hi = np.maximum(zp - reach, info.min), np.minimum(zp + reach, info.max)",

@@ -37,6 +37,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="float (default): the residual adds of quantized activations run in float, "
                         "so they compute the same on x86-64 and ARM; fused: left to ONNX Runtime's "
                         "QLinearAdd, whose rounding differs between the two")
+    p.add_argument("--int8-boundaries", default="float", choices=["float", "quantized"],
+                   help="float (default): no quantization where int8 computes nothing: the image "
+                        "input and the Gemm/MatMul outputs only float ops read (the edge model "
+                        "drifted 1.5 mm from fp32 instead of 2.1, at the same speed); quantized: "
+                        "the quantizer's own graph")
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "
                         "on --val-data is within P points")
@@ -169,7 +174,8 @@ def check_arguments(args: argparse.Namespace) -> None:
     int8_only = [f for f, given in (("--int8-weights", args.int8_weights != "portable"),
                                     ("--reduce-range", args.reduce_range),
                                     ("--int8-rounding", args.int8_rounding != "gptq"),
-                                    ("--int8-adds", args.int8_adds != "float")) if given]
+                                    ("--int8-adds", args.int8_adds != "float"),
+                                    ("--int8-boundaries", args.int8_boundaries != "float")) if given]
     if int8_only and not args.int8:
         raise PoselectrError(f"{int8_only[0]} sets how the int8 file is quantized: add --int8 (and --calib)")
     if args.val_samples < 1:
@@ -234,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
                                                 args.calib_method, reduce_range=args.reduce_range,
                                                 weights=args.int8_weights, geometry=geometry,
                                                 rounding=args.int8_rounding,
-                                                float_adds=args.int8_adds == "float")
+                                                float_adds=args.int8_adds == "float",
+                                                float_boundaries=args.int8_boundaries == "float")
             res = aa.result
             report["accuracy_aware"] = {"budget": "drift_mm" if by_drift else "add_points",
                                         "fp32_score": aa.fp32_accuracy,
@@ -251,15 +258,17 @@ def run(args: argparse.Namespace) -> int:
 
             res = quantize_int8(args.out, out8, images, idx, args.calib_method, reduce_range=args.reduce_range,
                                 weights=args.int8_weights, geometry=geometry,
-                                rounding=args.int8_rounding, float_adds=args.int8_adds == "float")
+                                rounding=args.int8_rounding, float_adds=args.int8_adds == "float",
+                                float_boundaries=args.int8_boundaries == "float")
         report["int8"] = {"path": str(out8), "bytes": out8.stat().st_size, "method": res.method,
                           "calibration_samples": len(images), "calibration_hash": digest,
                           "reduce_range": args.reduce_range, "weights": args.int8_weights,
                           "rounding": args.int8_rounding, "adds": args.int8_adds,
+                          "boundaries": args.int8_boundaries,
                           "kept_float": res.excluded_nodes, "dequantize_nodes": res.quantized_nodes}
         print(f"int8: {out8} ({report['int8']['bytes'] / 1e6:.2f} MB, {res.method}, "
               f"{len(images)} calibration crops, {args.int8_weights} weights, "
-              f"{args.int8_rounding} rounding, {args.int8_adds} adds, "
+              f"{args.int8_rounding} rounding, {args.int8_adds} adds, {args.int8_boundaries} boundaries, "
               f"{len(res.excluded_nodes)} nodes kept float)")
     report["seconds"] = time.perf_counter() - t0
     rep = args.out.with_name(args.out.name.removesuffix(".onnx") + ".export.json")

@@ -38,6 +38,37 @@ def write_pose_graph(path, nodes: list, features: str, initializers: list, size:
     write_model(proto, path)
 
 
+def run_pose_graph(path, x: np.ndarray) -> np.ndarray:
+    """(N, 12) outputs of the model file at `path` on images `x` (N, 3, S, S), object index 0."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return sess.run(None, {INPUT_IMAGE: x, INPUT_OBJECT: np.zeros(len(x), np.int64)})[0]
+
+
+def optimized_op_types(path, tmp_path) -> list[str]:
+    """The op types ONNX Runtime runs for the file at `path`, after its graph optimisations."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    so.log_severity_level = 3
+    ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return [n.op_type for n in onnx.load(so.optimized_model_filepath).graph.node]
+
+
+@pytest.fixture
+def run_pose():
+    """`run_pose_graph`."""
+    return run_pose_graph
+
+
+@pytest.fixture
+def ort_op_types():
+    """`optimized_op_types`."""
+    return optimized_op_types
+
+
 @pytest.fixture
 def pose_graph():
     """`write_pose_graph`, for tests that build their own small graphs."""

@@ -103,10 +103,13 @@ def test_int8_quantizes_convs_keeps_head_output_float_and_checks_calibration(exp
     convs = [n for n in proto.graph.node if n.op_type == "Conv"]
     assert convs and all(set(n.input) & q_inputs for n in convs)
     assert read_metadata(res.path).precision == "int8"
-    # The calibration crops set the ranges (MinMax): the network input's scale is their span.
-    scale = _activation_scales(res.path)["image"]
+    assert "image" not in _activation_scales(res.path)  # the stem reads it in float (float boundaries)
+    # The calibration crops set the ranges (MinMax): the network input's scale, where the
+    # quantizer's graph keeps it, is their span.
+    full = quantize_int8(path, tmp_path / "q.onnx", imgs, np.zeros(8, np.int64), float_boundaries=False)
+    scale = _activation_scales(full.path)["image"]
     assert scale == pytest.approx((imgs.max() - min(imgs.min(), 0.0)) / 255.0, rel=1e-3)
-    other = quantize_int8(path, tmp_path / "x4.onnx", imgs * 4, np.zeros(8, np.int64))
+    other = quantize_int8(path, tmp_path / "x4.onnx", imgs * 4, np.zeros(8, np.int64), float_boundaries=False)
     assert _activation_scales(other.path)["image"] == pytest.approx(4 * scale, rel=1e-3)
     with pytest.raises(PoselectrError, match="empty"):
         quantize_int8(path, tmp_path / "x.onnx", imgs[:0], np.zeros(0, np.int64))
@@ -183,6 +186,7 @@ def test_percentile_and_entropy_clip_the_tails_minmax_keeps(exported, tmp_path):
     (["--reduce-range"], "--reduce-range sets how the int8 file is quantized: add --int8"),
     (["--int8-rounding", "nearest"], "--int8-rounding sets how the int8 file is quantized: add --int8"),
     (["--int8-adds", "fused"], "--int8-adds sets how the int8 file is quantized: add --int8"),
+    (["--int8-boundaries", "quantized"], "--int8-boundaries sets how the int8 file is quantized: add --int8"),
     (["--int8", "--calib", "c", "--max-add-drop", "1", "--val-samples", "0"], "--val-samples takes"),
 ])
 def test_export_flags_are_checked_before_out_is_touched(tmp_path, capsys, flags, words):

@@ -9,7 +9,7 @@ from onnx import TensorProto, helper, numpy_helper
 from export.gptq import conv_patches, gptq_round
 from export.quantize import quantize_int8
 from runtime.errors import PoselectrError
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
+from runtime.metadata import INPUT_IMAGE
 
 SIZE = 16
 
@@ -135,30 +135,25 @@ def _images(rng, n):
     return (up + 0.05 * rng.normal(size=up.shape)).astype(np.float32)
 
 
-def _run(path, x):
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return sess.run(None, {INPUT_IMAGE: x, INPUT_OBJECT: np.zeros(len(x), np.int64)})[0]
-
-
-def _both_roundings(fp32, tmp_path, rng, tag="", **options):
+def _both_roundings(fp32, tmp_path, rng, run, tag="", **options):
     """({rounding: int8 file}, {rounding: mean squared output error vs fp32 on held-out images})."""
     calib, held_out = _images(rng, 64), _images(rng, 32)
     files = {r: quantize_int8(fp32, tmp_path / f"{r}{tag}.int8.onnx", calib, np.zeros(64, np.int64),
                               exclude=[], rounding=r, **options).path
              for r in ("nearest", "gptq")}
-    ref = _run(fp32, held_out)
-    return files, {r: float(np.mean((_run(p, held_out) - ref) ** 2)) for r, p in files.items()}
+    ref = run(fp32, held_out)
+    return files, {r: float(np.mean((run(p, held_out) - ref) ** 2)) for r, p in files.items()}
 
 
 def _initializers(path):
     return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
 
 
-def test_gptq_int8_file_is_closer_to_fp32_on_held_out_images(tmp_path, pose_graph):
+def test_gptq_int8_file_is_closer_to_fp32_on_held_out_images(tmp_path, pose_graph, run_pose):
     rng = np.random.default_rng(0)
     fp32 = tmp_path / "m.onnx"
     _smooth_conv_model(pose_graph, fp32, rng)
-    files, err = _both_roundings(fp32, tmp_path, rng)
+    files, err = _both_roundings(fp32, tmp_path, rng, run_pose)
     assert err["gptq"] < 0.8 * err["nearest"], err
     q = {r: _initializers(p) for r, p in files.items()}
     # the grid is the quantizer's: same scales and zero points, integers moved only a little
@@ -180,13 +175,13 @@ def test_an_unknown_rounding_is_refused(tmp_path, pose_graph):
 
 @pytest.mark.parametrize("options", [{}, {"reduce_range": True, "weights": "s8"}],
                          ids=["portable-8-bit", "s8-7-bit"])
-def test_gptq_on_depthwise_and_dilated_convs(tmp_path, pose_graph, options):
+def test_gptq_on_depthwise_and_dilated_convs(tmp_path, pose_graph, run_pose, options):
     """Lite0's depthwise convs and dilated convs re-rounded through quantize_int8, and no integer
     outside the range the quantizer used (7-bit weights stay 7-bit). int8 weights only where they
     cannot saturate on AVX2-only CPUs: 7-bit, and the depthwise conv's own int32 kernel."""
     fp32 = tmp_path / "m.onnx"
     _depthwise_model(pose_graph, fp32, np.random.default_rng(1))
-    files, err = _both_roundings(fp32, tmp_path, np.random.default_rng(1), **options)
+    files, err = _both_roundings(fp32, tmp_path, np.random.default_rng(1), run_pose, **options)
     assert err["gptq"] < 0.9 * err["nearest"], err
     near, gptq = _initializers(files["nearest"]), _initializers(files["gptq"])
     for w in ("w1", "wd", "w2"):

@@ -3,12 +3,10 @@ whose rounding differs between x86-64 and ARM (the first difference between the 
 edge model)."""
 
 import numpy as np
-import onnx
-import onnxruntime as ort
 from onnx import helper, numpy_helper
 
 from export.quantize import quantize_int8
-from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
+from runtime.metadata import INPUT_IMAGE
 
 SIZE = 8
 
@@ -28,20 +26,7 @@ def _residual_model(write, path, rng) -> None:
     write(path, nodes, "g", weights, SIZE)
 
 
-def _optimized_ops(path, tmp_path) -> list[str]:
-    so = ort.SessionOptions()
-    so.optimized_model_filepath = str(tmp_path / "optimized.onnx")
-    so.log_severity_level = 3
-    ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    return [n.op_type for n in onnx.load(so.optimized_model_filepath).graph.node]
-
-
-def _run(path, x):
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return sess.run(None, {INPUT_IMAGE: x, INPUT_OBJECT: np.zeros(len(x), np.int64)})[0]
-
-
-def test_the_residual_add_is_not_fused_into_qlinearadd(tmp_path, pose_graph):
+def test_the_residual_add_is_not_fused_into_qlinearadd(tmp_path, pose_graph, ort_op_types, run_pose):
     rng = np.random.default_rng(0)
     fp32 = tmp_path / "m.onnx"
     _residual_model(pose_graph, fp32, rng)
@@ -49,11 +34,11 @@ def test_the_residual_add_is_not_fused_into_qlinearadd(tmp_path, pose_graph):
     idx = np.zeros(16, np.int64)
     kept = quantize_int8(fp32, tmp_path / "float.int8.onnx", calib, idx, exclude=[]).path
     fused = quantize_int8(fp32, tmp_path / "fused.int8.onnx", calib, idx, exclude=[], float_adds=False).path
-    assert "QLinearAdd" in _optimized_ops(fused, tmp_path)  # what ONNX Runtime does by itself
-    ops = _optimized_ops(kept, tmp_path)
+    assert "QLinearAdd" in ort_op_types(fused, tmp_path)  # what ONNX Runtime does by itself
+    ops = ort_op_types(kept, tmp_path)
     assert "QLinearAdd" not in ops and "Sum" in ops and "QLinearConv" in ops
     # the model that runs is the same one: only where the addition is rounded moves
     x = rng.random((4, 3, SIZE, SIZE)).astype(np.float32)
-    ref, a, b = _run(fp32, x), _run(kept, x), _run(fused, x)
+    ref, a, b = run_pose(fp32, x), run_pose(kept, x), run_pose(fused, x)
     scale = np.abs(ref).max()
     assert np.abs(a - ref).max() < 0.05 * scale and np.abs(a - b).max() < 0.05 * scale

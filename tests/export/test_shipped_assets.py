@@ -46,3 +46,17 @@ def test_a_shipped_int8_file_adds_its_residuals_in_float(name):
     fused = [n.name for n in g.node if n.op_type == "Add" and all(i in dequantized for i in n.input)]
     assert not fused, fused
     assert sum(n.op_type == "Sum" for n in g.node) >= 6  # Lite0's residual adds
+
+
+@pytest.mark.parametrize("name", ["edge", "lmo"])
+def test_a_shipped_int8_file_quantizes_only_where_int8_computes(name):
+    """No Q/DQ round trip on the image or before a float op (export's `--int8-boundaries float`):
+    each cost the edge model drift and bought no integer kernel."""
+    import onnx
+
+    from export.quantize import boundaries_in_float
+    from runtime.metadata import INPUT_IMAGE
+
+    proto = onnx.load(str(ASSETS / f"{name}.int8.onnx"))
+    assert not [n.name for n in proto.graph.node if n.op_type == "QuantizeLinear" and INPUT_IMAGE in n.input]
+    assert boundaries_in_float(proto) == 0
