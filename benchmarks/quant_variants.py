@@ -113,12 +113,12 @@ def variants(fp32: Path) -> dict[str, dict]:
                                    "accuracy-aware export by drift gives back)",
                             "kwargs": {"exclude": shipped_float + g["depthwise"]}},
         "nearest-rounding": {"doc": "each weight rounded to its nearest grid point (--int8-rounding "
-                                    "nearest; the export before Dec 21)", "kwargs": {"rounding": "nearest"}},
-        "fused-adds": {"doc": "residual adds left to ONNX Runtime's QLinearAdd (--int8-adds fused; "
-                              "the export before Dec 21)", "kwargs": {"float_adds": False}},
+                                    "nearest)", "kwargs": {"rounding": "nearest"}},
+        "fused-adds": {"doc": "residual adds left to ONNX Runtime's QLinearAdd (--int8-adds fused)",
+                       "kwargs": {"float_adds": False}},
         "quantized-boundaries": {"doc": "the image input and the Gemm/MatMul outputs only float ops "
                                         "read quantized too (--int8-boundaries quantized; the export "
-                                        "before Dec 21, afternoon)", "kwargs": {"float_boundaries": False}},
+                                        "of Dec 21, morning)", "kwargs": {"float_boundaries": False}},
         "dec20-recipe": {"doc": "nearest rounding, fused adds, quantized boundaries: the recipe of "
                                 "docs/BENCHMARKS.md's tables",
                          "kwargs": {"rounding": "nearest", "float_adds": False, "float_boundaries": False}},

@@ -116,7 +116,7 @@ def quantize_with_accuracy_control(
         res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
                             reduce_range=reduce_range, weights=weights, geometry=geometry,
                             rounding=rounding, float_adds=float_adds,
-                        float_boundaries=float_boundaries)
+                            float_boundaries=float_boundaries)
         acc = evaluate(out_path)
         trials.append({"excluded": len(exclude), "accuracy": acc, "fell_back": batch})
     return AccuracyAwareResult(res, fp32_acc, acc, fell_back, trials)

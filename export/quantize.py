@@ -34,8 +34,9 @@ export/gptq.py): the same grid, integers chosen for the layer's output instead o
 nearest point. On the edge model it took the int8 file's drift from 3.1 to 2.1 mm.
 Last, the Q/DQ pairs where int8 computes nothing are removed (`float_boundaries=`,
 `boundaries_in_float`): the image input, and the Gemm/MatMul outputs that only float ops read
-(GELU, sparsemax, residual adds). Every product still runs in an integer kernel; the pairs only
-rounded values to 8 bits on their way into float ops. Edge model: 2.1 -> 1.6 mm.
+(GELU, sparsemax, residual adds). Those Gemm/MatMul still run in integer kernels, and the pairs
+only rounded their results to 8 bits on the way into float ops; the stem conv that reads the
+image runs in float. Edge model: 2.1 -> 1.6 mm on the test split.
 """
 
 from __future__ import annotations
@@ -185,7 +186,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             the same on every CPU; False leaves them to ONNX Runtime's QLinearAdd fusion.
         float_boundaries: no quantization where int8 computes nothing (`boundaries_in_float`):
             the image input, and the Gemm/MatMul outputs that only float ops read (the edge
-            model's drift 2.1 -> 1.5 mm at the same speed); False keeps the quantizer's graph.
+            model's drift 2.1 -> 1.6 mm at the same speed); False keeps the quantizer's graph.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -282,21 +283,29 @@ def adds_in_float(proto: onnx.ModelProto) -> int:
 
 # ops that only move values: a DQ -> Reshape -> Q is requantized for the next int8 op
 _DATA_MOVEMENT = ("Reshape", "Transpose", "Squeeze", "Unsqueeze", "Flatten")
+# ops ONNX Runtime's QDQ fusion can run in int8 (QLinearAdd, QLinearConcat, ...) when their output
+# is quantized again: a reader of these keeps its input's pair
+_FUSABLE = ("Add", "Mul", "Concat", "MaxPool", "AveragePool", "GlobalAveragePool", "Resize", "Gather",
+            "Softmax", "Sigmoid", "LeakyRelu", "Where", "Relu", "Clip", "Pad", "Split", "ArgMax")
 
 
 def boundaries_in_float(proto: onnx.ModelProto) -> int:
     """Remove the Q -> DQ pairs where int8 computes nothing, in place; returns how many.
 
-    - The image input. Its three channels are normalised with their own mean and std, then
-      quantized with one scale; the stem conv that reads it has 3 input channels (27 weights per
-      output) and runs no slower in float (its weights stay int8-rounded, dequantized).
+    - The image input, when only convs read it. Its three channels are normalised with their own
+      mean and std, then quantized with one scale; the stem conv that reads it has 3 input
+      channels (27 weights per output) and runs no slower in float (its weights stay
+      int8-rounded, dequantized). That conv is the one product this moves to float.
     - A Gemm or MatMul output whose values reach only float ops (through reshapes and
       transposes): the GELU after the pose head's and the encoder's first Gemms, sparsemax after
       the attention scores, the residual adds after projections. ONNX Runtime still runs those
       products in int8 without the output's QuantizeLinear (QGemm with a float output,
       MatMulIntegerToFloat), so the pair only rounded the result to 8 bits before a float op.
-    On the edge model (800 validation crops of data/synth_val): mean ADD drift against PyTorch
-    2.09 -> 1.50 mm, latency 0.98x (2 threads, AVX2 host), 20 DQ nodes fewer; docs/RESULTS.md.
+      A reader that ONNX Runtime may run in int8 keeps the pair: a Conv, Gemm or MatMul, or an
+      Add, Concat, MaxPool ... whose output is quantized again (its QDQ fusion's pattern).
+    The removed pairs' scales and zero points are removed too.
+    On the edge model (1,500 validation crops of data/synth_val): mean ADD drift against PyTorch
+    2.12 -> 1.59 mm, 17 pairs, latency 0.975x (2 threads, AVX2 host); docs/RESULTS.md.
     """
     g = proto.graph
     inits = {t.name for t in g.initializer}
@@ -307,11 +316,17 @@ def boundaries_in_float(proto: onnx.ModelProto) -> int:
             readers.setdefault(i, []).append(n)
     outputs = {o.name for o in g.output}
 
+    def requantized(node: onnx.NodeProto) -> bool:
+        return any(r.op_type == "QuantizeLinear" for o in node.output for r in readers.get(o, []))
+
     def reaches_int8(tensor: str) -> bool:
+        """True when a reader of `tensor` (through data movement) may run in int8."""
         for r in readers.get(tensor, []):
-            if r.op_type == "QuantizeLinear":
-                return True
-            if r.op_type in _DATA_MOVEMENT and r.input[0] == tensor and reaches_int8(r.output[0]):
+            if r.op_type in _DATA_MOVEMENT and r.input[0] == tensor:
+                if reaches_int8(r.output[0]):
+                    return True
+            elif (r.op_type == "QuantizeLinear" or r.op_type in QUANTIZED_OPS
+                  or (r.op_type in _FUSABLE and requantized(r))):
                 return True
         return tensor in outputs
 
@@ -323,16 +338,19 @@ def boundaries_in_float(proto: onnx.ModelProto) -> int:
         dqs = readers.get(q.output[0], [])
         if not dqs or any(d.op_type != "DequantizeLinear" for d in dqs) or q.output[0] in outputs:
             continue
-        if src is None:
-            keep = q.input[0] != INPUT_IMAGE
+        if src is None:  # a graph input
+            drop = q.input[0] == INPUT_IMAGE and all(
+                d.output[0] not in outputs and all(r.op_type == "Conv" for r in readers.get(d.output[0], []))
+                for d in dqs)
         elif src.op_type in ("Gemm", "MatMul"):
-            keep = any(reaches_int8(d.output[0]) for d in dqs)
+            drop = not any(reaches_int8(d.output[0]) for d in dqs)
         else:
-            keep = True
-        if not keep:
+            drop = False
+        if drop:
             dropped.append((q, dqs))
     rename = {d.output[0]: q.input[0] for q, dqs in dropped for d in dqs}
     gone = {id(n) for q, dqs in dropped for n in (q, *dqs)}
+    params = {i for q, dqs in dropped for n in (q, *dqs) for i in n.input[1:]}
     kept = [n for n in g.node if id(n) not in gone]
     for n in kept:
         for k, i in enumerate(n.input):
@@ -340,6 +358,10 @@ def boundaries_in_float(proto: onnx.ModelProto) -> int:
                 n.input[k] = rename[i]
     del g.node[:]
     g.node.extend(kept)
+    still_read = {i for n in kept for i in n.input}
+    unused = [t for t in g.initializer if t.name in params and t.name not in still_read]
+    for t in unused:
+        g.initializer.remove(t)
     return len(dropped)
 
 

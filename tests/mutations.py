@@ -476,6 +476,22 @@ MUTANTS: list[Mutant] = [
         "a Gemm output an int8 product reads through a reshape loses its quantization: that product runs float",
     ),
     Mutant(
+        "int8-boundaries-direct-readers-ignored",
+        "export/quantize.py",
+        "            elif (r.op_type == \"QuantizeLinear\" or r.op_type in QUANTIZED_OPS",
+        "            elif (r.op_type == \"QuantizeLinear\" or False",
+        ["tests/export/test_int8_boundaries.py"],
+        "a Gemm output that another Gemm reads directly loses its quantization: that Gemm runs float",
+    ),
+    Mutant(
+        "int8-boundaries-any-requantized-reader",
+        "export/quantize.py",
+        "                  or (r.op_type in _FUSABLE and requantized(r))):",
+        "                  or requantized(r)):",
+        ["tests/export/test_int8_boundaries.py"],
+        "a Gemm output GELU reads is requantized because the GELU's output is: no float boundary",
+    ),
+    Mutant(
         "gptq-uses-the-dtype-range",
         "export/gptq.py",
         "        lo, hi = np.maximum(zp - reach, info.min), np.minimum(zp + reach, info.max)",

@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--int8-boundaries", default="float", choices=["float", "quantized"],
                    help="float (default): no quantization where int8 computes nothing: the image "
                         "input and the Gemm/MatMul outputs only float ops read (the edge model "
-                        "drifted 1.5 mm from fp32 instead of 2.1, at the same speed); quantized: "
+                        "drifted 1.6 mm from fp32 instead of 2.1, at the same speed); quantized: "
                         "the quantizer's own graph")
     p.add_argument("--max-add-drop", type=float, default=None,
                    help="accuracy-aware int8: fall layers back to float until the ADD(-S) drop "

@@ -5,6 +5,7 @@ objects, so a file left behind when its checkpoint gained a depth correction wou
 that no parity run measured. (The parity suite runs the edge pair on rendered scenes; the LM-O
 pair is meant for real photos, which CI does not have, so this check is all CI has of it.)"""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -58,5 +59,16 @@ def test_a_shipped_int8_file_quantizes_only_where_int8_computes(name):
     from runtime.metadata import INPUT_IMAGE
 
     proto = onnx.load(str(ASSETS / f"{name}.int8.onnx"))
-    assert not [n.name for n in proto.graph.node if n.op_type == "QuantizeLinear" and INPUT_IMAGE in n.input]
+    g = proto.graph
+    assert not [n.name for n in g.node if n.op_type == "QuantizeLinear" and INPUT_IMAGE in n.input]
     assert boundaries_in_float(proto) == 0
+    # and every product the export did not keep float still reads int8 inputs: only the stem,
+    # which reads the image, runs in float
+    kept_float = set(json.loads((ASSETS / f"{name}.export.json").read_text())["int8"]["kept_float"])
+    inits = {t.name for t in g.initializer}
+    dequantized = {n.output[0] for n in g.node if n.op_type == "DequantizeLinear"}
+    float_products = [n.name for n in g.node if n.op_type in ("Conv", "Gemm", "MatMul")
+                      and n.name not in kept_float and any(i and i not in dequantized | inits for i in n.input)]
+    assert float_products == ["/backbone/_conv_stem/Conv"], float_products
+    read = {i for n in g.node for i in n.input}
+    assert all(t.name in read for t in g.initializer)  # no scale left behind by a removed pair
