@@ -55,7 +55,7 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
                      op_types: tuple[str, ...] | list[str] | None = None,
                      exclude: list[str] | None = None, per_channel: bool = True,
                      extra: dict | None = None, activation: str = "QUInt8", weights: str = "portable",
-                     reduce_range: bool = False, rounding: str = "gptq", float_adds: bool = True,
+                     reduce_range: bool = False, rounding: str = "sequential", float_adds: bool = True,
                      float_boundaries: bool = True) -> Path:
     """export/quantize.py's recipe (QDQ, MinMax, u8 activations, portable per-channel weights,
     its default float nodes) with the given options changed: `quantize_int8` with those options."""
@@ -112,6 +112,9 @@ def variants(fp32: Path) -> dict[str, dict]:
         "depthwise-float": {"doc": "the depthwise convs left float (the first layers an "
                                    "accuracy-aware export by drift gives back)",
                             "kwargs": {"exclude": shipped_float + g["depthwise"]}},
+        "gptq-rounding": {"doc": "each conv rounded by GPTQ against fp32's inputs, no bias "
+                                 "correction (--int8-rounding gptq; the export of Dec 21, "
+                                 "afternoon)", "kwargs": {"rounding": "gptq"}},
         "nearest-rounding": {"doc": "each weight rounded to its nearest grid point (--int8-rounding "
                                     "nearest)", "kwargs": {"rounding": "nearest"}},
         "fused-adds": {"doc": "residual adds left to ONNX Runtime's QLinearAdd (--int8-adds fused)",

@@ -89,7 +89,7 @@ def quantize_with_accuracy_control(
     fp32_path: Path, out_path: Path, images: np.ndarray, obj_index: np.ndarray,
     evaluate: Evaluator, max_drop: float, method: str = "minmax", step: int = 2,
     max_trials: int = 12, reduce_range: bool = False, weights: str = "portable",
-    geometry: np.ndarray | None = None, rounding: str = "gptq", float_adds: bool = True,
+    geometry: np.ndarray | None = None, rounding: str = "sequential", float_adds: bool = True,
     float_boundaries: bool = True,
 ) -> AccuracyAwareResult:
     """See module doc. `max_drop` in accuracy points (percent); `geometry`: the calibration

@@ -37,6 +37,10 @@ Last, the Q/DQ pairs where int8 computes nothing are removed (`float_boundaries=
 (GELU, sparsemax, residual adds). Those Gemm/MatMul still run in integer kernels, and the pairs
 only rounded their results to 8 bits on the way into float ops; the stem conv that reads the
 image runs in float. Edge model: 2.1 -> 1.6 mm on the test split.
+Then, on that final graph, the convolutions' weights are fitted again, one layer after another,
+to the int8 inputs the layers before them give them (`rounding="sequential"`, the default): each
+layer's target is fp32's output, so it absorbs part of the rounding upstream, and its bias takes
+the mean error left. Edge model: 1.6 -> 1.4 mm on the test split.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from __future__ import annotations
 import logging
 import re
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,7 +62,7 @@ from runtime.model_file import read_metadata, set_metadata, write_model
 
 METHODS = ("minmax", "percentile", "entropy")
 WEIGHT_SCHEMES = ("portable", "s8")
-ROUNDINGS = ("gptq", "nearest")
+ROUNDINGS = ("sequential", "gptq", "nearest")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 # What the quantizer is told to quantize: the MAC-carrying ops, and Relu, which it folds into the
 # preceding conv's output scale instead of leaving a DQ -> Relu -> Q round trip after it
@@ -155,8 +159,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                   op_types: Sequence[str] | None = None,
                   extra_options: dict | None = None, reduce_range: bool = False,
                   weights: str = "portable", geometry: np.ndarray | None = None,
-                  rounding: str = "gptq", float_adds: bool = True,
-                  float_boundaries: bool = True) -> QuantizeResult:
+                  rounding: str = "sequential", float_adds: bool = True,
+                  float_boundaries: bool = True,
+                  progress: Callable[[int, int, str], None] | None = None) -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
     Args:
@@ -179,14 +184,18 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             (int8 everywhere: for VNNI x86-64 and ARM only; saturates on AVX2-only x86-64).
         geometry: (N, 3) float32 crop geometry of the calibration crops; required by a model
             that reads it (`metadata.crop_geometry`).
-        rounding: "gptq" (default): the convolutions' int8 weights rounded to minimise their
-            output error on the calibration crops (export/gptq.py; the edge model's drift 3.1 ->
-            2.1 mm); "nearest": each weight to its nearest grid point, ONNX Runtime's own.
+        rounding: "sequential" (default): the convolutions' int8 weights fitted layer after
+            layer to the int8 inputs the layers before them give them, fp32's outputs as the
+            target, rounded with GPTQ, their biases corrected (export/gptq.py; the edge model's
+            test drift 1.62 -> 1.40 mm; one int8 graph run per layer: minutes on the edge model);
+            "gptq": each layer rounded against fp32's own inputs (3.1 -> 2.1 mm against nearest);
+            "nearest": each weight to its nearest grid point, ONNX Runtime's own.
         float_adds: add quantized activations in float (`adds_in_float`), so those adds compute
             the same on every CPU; False leaves them to ONNX Runtime's QLinearAdd fusion.
         float_boundaries: no quantization where int8 computes nothing (`boundaries_in_float`):
             the image input, and the Gemm/MatMul outputs that only float ops read (the edge
             model's drift 2.1 -> 1.6 mm at the same speed); False keeps the quantizer's graph.
+        progress: called with (layer, layers, name) as `rounding="sequential"` fits each layer.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -221,7 +230,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         extra["TensorQuantOverrides"] = {**gemm_weight_overrides(fp32_path),
                                          **extra.get("TensorQuantOverrides", {})}
     if rounding not in ROUNDINGS:
-        raise PoselectrError(f"unknown int8 weight rounding {rounding!r}; use {' or '.join(ROUNDINGS)}")
+        raise PoselectrError(f"unknown int8 weight rounding {rounding!r}; use {', '.join(ROUNDINGS)}")
     if activation_type not in ("QUInt8", "QInt8"):
         raise PoselectrError(f"activation_type must be QUInt8 or QInt8, got {activation_type!r}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -243,13 +252,15 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         proto, pre_proto = onnx.load(str(q)), onnx.load(str(pre))
         if weights == "portable":  # against the graph that was quantized: its names
             fit_uint8_weight_biases(proto, pre_proto)
+        feeds = ArrayReader(images, obj_index, 16 if _dynamic_batch(pre_proto) else 1, geometry)
         if rounding == "gptq":  # after the scales are final
-            batch = 16 if _dynamic_batch(pre_proto) else 1
-            round_conv_weights(proto, pre_proto, ArrayReader(images, obj_index, batch, geometry))
+            round_conv_weights(proto, pre_proto, feeds)
         if float_adds:
             adds_in_float(proto)
         if float_boundaries:
             boundaries_in_float(proto)
+        if rounding == "sequential":  # on the final graph: its int8 inputs are what is fitted to
+            round_conv_weights(proto, pre_proto, feeds, sequential=True, progress=progress)
     set_metadata(proto, _with_precision(meta, "int8"))
     write_model(proto, out_path)
     quantized = sum(1 for n in proto.graph.node if n.op_type == "DequantizeLinear")

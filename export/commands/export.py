@@ -29,10 +29,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reduce-range", action="store_true",
                    help="7-bit weights: ONNX Runtime's own remedy for int16 saturation on AVX2-only "
                         "x86-64; the portable default needs none (7-bit doubled the edge model's drift)")
-    p.add_argument("--int8-rounding", default="gptq", choices=["gptq", "nearest"],
-                   help="gptq (default): round the convolutions' int8 weights to minimise their "
-                        "output error on the --calib crops (the edge model drifted 2.1 mm from "
-                        "fp32 instead of 3.1); nearest: each weight to its nearest grid point")
+    p.add_argument("--int8-rounding", default="sequential", choices=["sequential", "gptq", "nearest"],
+                   help="sequential (default): fit the convolutions' int8 weights layer after "
+                        "layer to the int8 inputs the layers before them give them, fp32's outputs "
+                        "the target, and correct their biases (the edge model drifted 1.4 mm from "
+                        "PyTorch instead of 1.6; a few minutes); gptq: each layer rounded against "
+                        "fp32's own inputs (2.1 mm instead of 3.1); nearest: each weight to its "
+                        "nearest grid point")
     p.add_argument("--int8-adds", default="float", choices=["float", "fused"],
                    help="float (default): the residual adds of quantized activations run in float, "
                         "so they compute the same on x86-64 and ARM; fused: left to ONNX Runtime's "
@@ -173,13 +176,22 @@ def check_arguments(args: argparse.Namespace) -> None:
         raise PoselectrError(f"{budgets[0]} is a budget for the int8 file: add --int8 (and --calib)")
     int8_only = [f for f, given in (("--int8-weights", args.int8_weights != "portable"),
                                     ("--reduce-range", args.reduce_range),
-                                    ("--int8-rounding", args.int8_rounding != "gptq"),
+                                    ("--int8-rounding", args.int8_rounding != "sequential"),
                                     ("--int8-adds", args.int8_adds != "float"),
                                     ("--int8-boundaries", args.int8_boundaries != "float")) if given]
     if int8_only and not args.int8:
         raise PoselectrError(f"{int8_only[0]} sets how the int8 file is quantized: add --int8 (and --calib)")
     if args.val_samples < 1:
         raise PoselectrError(f"--val-samples takes a count >= 1, got {args.val_samples}")
+
+
+def _layer_progress(layer: int, layers: int, name: str) -> None:
+    """One line, rewritten in place, as sequential rounding fits each layer."""
+    import sys
+
+    sys.stderr.write(f"\rint8 sequential rounding: layer {layer}/{layers} {name[:48]:48s}"
+                     + ("\n" if layer == layers else ""))
+    sys.stderr.flush()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -259,7 +271,8 @@ def run(args: argparse.Namespace) -> int:
             res = quantize_int8(args.out, out8, images, idx, args.calib_method, reduce_range=args.reduce_range,
                                 weights=args.int8_weights, geometry=geometry,
                                 rounding=args.int8_rounding, float_adds=args.int8_adds == "float",
-                                float_boundaries=args.int8_boundaries == "float")
+                                float_boundaries=args.int8_boundaries == "float",
+                                progress=_layer_progress)
         report["int8"] = {"path": str(out8), "bytes": out8.stat().st_size, "method": res.method,
                           "calibration_samples": len(images), "calibration_hash": digest,
                           "reduce_range": args.reduce_range, "weights": args.int8_weights,

@@ -9,7 +9,7 @@ from onnx import TensorProto, helper, numpy_helper
 from export.gptq import conv_patches, gptq_round
 from export.quantize import quantize_int8
 from runtime.errors import PoselectrError
-from runtime.metadata import INPUT_IMAGE
+from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
 
 SIZE = 16
 
@@ -94,19 +94,20 @@ def test_conv_patches_are_what_the_conv_multiplies():
     np.testing.assert_allclose(mine.reshape(4, 2, *y.shape[2:]).transpose(1, 0, 2, 3), y, atol=1e-4)
 
 
-def _smooth_conv_model(write, path, rng):
+def _smooth_conv_model(write, path, rng, bias2=False):
     """image (N,3,16,16) -> 3x3 conv (16) -> Relu -> 3x3 conv (12) -> mean -> (N,12): a stem."""
     w1 = rng.normal(size=(16, 3, 3, 3)) * 0.3
     w2 = rng.normal(size=(12, 16, 3, 3)) * 0.1
     nodes = [
         helper.make_node("Conv", [INPUT_IMAGE, "w1", "b1"], ["c1"], name="conv1", pads=[1, 1, 1, 1]),
         helper.make_node("Relu", ["c1"], ["r1"], name="relu1"),
-        helper.make_node("Conv", ["r1", "w2"], ["c2"], name="conv2", pads=[1, 1, 1, 1]),
+        helper.make_node("Conv", ["r1", "w2"] + ["b2"] * bias2, ["c2"], name="conv2", pads=[1, 1, 1, 1]),
         helper.make_node("ReduceMean", ["c2"], ["g"], name="pool", axes=[2, 3], keepdims=0),
     ]
     write(path, nodes, "g", [numpy_helper.from_array(w1.astype(np.float32), "w1"),
                              numpy_helper.from_array(np.full(16, 0.1, np.float32), "b1"),
-                             numpy_helper.from_array(w2.astype(np.float32), "w2")], SIZE)
+                             numpy_helper.from_array(w2.astype(np.float32), "w2")]
+          + [numpy_helper.from_array(np.linspace(-0.2, 0.2, 12).astype(np.float32), "b2")] * bias2, SIZE)
 
 
 def _depthwise_model(write, path, rng):
@@ -135,12 +136,12 @@ def _images(rng, n):
     return (up + 0.05 * rng.normal(size=up.shape)).astype(np.float32)
 
 
-def _both_roundings(fp32, tmp_path, rng, run, tag="", **options):
+def _both_roundings(fp32, tmp_path, rng, run, tag="", roundings=("nearest", "gptq"), **options):
     """({rounding: int8 file}, {rounding: mean squared output error vs fp32 on held-out images})."""
     calib, held_out = _images(rng, 64), _images(rng, 32)
     files = {r: quantize_int8(fp32, tmp_path / f"{r}{tag}.int8.onnx", calib, np.zeros(64, np.int64),
                               exclude=[], rounding=r, **options).path
-             for r in ("nearest", "gptq")}
+             for r in roundings}
     ref = run(fp32, held_out)
     return files, {r: float(np.mean((run(p, held_out) - ref) ** 2)) for r, p in files.items()}
 
@@ -169,7 +170,8 @@ def test_an_unknown_rounding_is_refused(tmp_path, pose_graph):
     rng = np.random.default_rng(0)
     fp32 = tmp_path / "m.onnx"
     _smooth_conv_model(pose_graph, fp32, rng)
-    with pytest.raises(PoselectrError, match="unknown int8 weight rounding 'stochastic'; use gptq or nearest"):
+    with pytest.raises(PoselectrError,
+                       match="unknown int8 weight rounding 'stochastic'; use sequential, gptq, nearest"):
         quantize_int8(fp32, tmp_path / "x.onnx", _images(rng, 4), np.zeros(4, np.int64), rounding="stochastic")
 
 
@@ -189,3 +191,69 @@ def test_gptq_on_depthwise_and_dilated_convs(tmp_path, pose_graph, run_pose, opt
         q, qn = gptq[f"{w}_quantized"].astype(int) - zp, near[f"{w}_quantized"].astype(int) - zp
         assert (q != qn).any(), f"{w} was not re-rounded"
         assert np.abs(q).max() <= np.abs(qn).max() <= (64 if options else 128), w
+
+
+def test_the_sequential_target_maps_int8_inputs_to_the_fp32_outputs():
+    """W* = argmin ||W X - W* X_q||^2, the least-squares fit of the fp32 outputs from the inputs
+    the int8 graph gives; with X_q = X it is W itself."""
+    from export.gptq import _Layer
+
+    rng = np.random.default_rng(3)
+    conv = helper.make_node("Conv", ["x", "w"], ["y"], name="c")  # 1x1, no padding
+    w = rng.normal(size=(4, 6, 1, 1))
+    x = rng.normal(size=(50, 6, 4, 4)).astype(np.float32)
+    x_q = (x + 0.2 * np.roll(x, 1, axis=1) + 0.05 * rng.normal(size=x.shape)).astype(np.float32)
+    layer = _Layer(conv, w, depthwise=False)
+    layer.add(x, x_q)
+    cols, cols_q = (conv_patches(a, conv, (1, 1))[:, 0] for a in (x, x_q))  # (6, M)
+    best = np.linalg.lstsq(cols_q.T.astype(np.float64), (w.reshape(4, 6) @ cols).T, rcond=None)[0].T
+    np.testing.assert_allclose(layer.target(damping=0.0), best, rtol=1e-4, atol=1e-6)  # float32 patches
+    same = _Layer(conv, w, depthwise=False)
+    same.add(x, x)
+    np.testing.assert_allclose(same.target(damping=0.01), w.reshape(4, 6), atol=1e-12)
+
+
+def _tensor_error(model, fp32, tensor, images, per_channel_mean=False):
+    """Mean squared (or, per channel, mean) difference of one intermediate tensor, int8 vs fp32."""
+    from export.gptq import _probe_session
+
+    feed = {INPUT_IMAGE: images, INPUT_OBJECT: np.zeros(len(images), np.int64)}
+    a, b = (_probe_session(onnx.load(str(p)), [tensor]).run([tensor], feed)[0] for p in (model, fp32))
+    return np.abs((a - b).mean(axis=(0, 2, 3))) if per_channel_mean else float(np.mean((a - b) ** 2))
+
+
+@pytest.mark.parametrize("build", [_smooth_conv_model, _depthwise_model], ids=["conv", "depthwise"])
+def test_sequential_rounding_fits_each_layer_to_its_int8_inputs(tmp_path, pose_graph, build):
+    """The last conv reads the int8 output of the layers before it: fitted to those inputs, its
+    output is closer to fp32's than per-layer GPTQ's, on the calibration images (what it
+    minimises) and on held-out ones. The first conv reads the float image (a float boundary):
+    there the fit changes nothing, and its integers are GPTQ's."""
+    rng = np.random.default_rng(0)
+    fp32 = tmp_path / "m.onnx"
+    build(pose_graph, fp32, rng)
+    calib, held_out = _images(rng, 64), _images(rng, 256)
+    files = {r: quantize_int8(fp32, tmp_path / f"{r}.int8.onnx", calib, np.zeros(64, np.int64),
+                              exclude=[], rounding=r).path for r in ("gptq", "sequential")}
+    for images, bound in ((calib, 0.96), (held_out, 0.98)):
+        err = {r: _tensor_error(f, fp32, "c2", images) for r, f in files.items()}
+        assert err["sequential"] < bound * err["gptq"], err
+    gptq, seq = _initializers(files["gptq"]), _initializers(files["sequential"])
+    np.testing.assert_array_equal(seq["w1_quantized"], gptq["w1_quantized"])
+    assert (seq["w2_quantized"] != gptq["w2_quantized"]).any()
+
+
+def test_sequential_rounding_corrects_each_channels_mean_error(tmp_path, pose_graph):
+    """The int32 bias takes what is left of each channel's mean error on the calibration images,
+    the small shift of a rounding error's mean, not a new bias."""
+    rng = np.random.default_rng(0)
+    fp32 = tmp_path / "m.onnx"
+    _smooth_conv_model(pose_graph, fp32, rng, bias2=True)
+    calib = _images(rng, 64)
+    files = {r: quantize_int8(fp32, tmp_path / f"{r}.int8.onnx", calib, np.zeros(64, np.int64),
+                              exclude=[], rounding=r).path for r in ("gptq", "sequential")}
+    mean = {r: _tensor_error(f, fp32, "c2", calib, per_channel_mean=True) for r, f in files.items()}
+    assert mean["sequential"].max() < 0.1 * mean["gptq"].max(), mean
+    gptq, seq = _initializers(files["gptq"]), _initializers(files["sequential"])
+    moved = seq["b2_quantized"].astype(np.int64) - gptq["b2_quantized"]
+    assert seq["b2_quantized"].dtype == np.int32 and moved.any()
+    assert np.abs(moved * seq["b2_quantized_scale"]).max() < 0.05
