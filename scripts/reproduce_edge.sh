@@ -40,8 +40,9 @@
 # (docs/RESULTS.md, "An off-axis depth correction fitted on validation scenes").
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
 # with or without VNNI and on ARM; minmax over 256 validation crops; the convolutions' weights
-# rounded by GPTQ, the residual adds in float, and no quantization where int8 computes
-# nothing (image input, products only float ops read): the export defaults since Dec 21.
+# rounded by GPTQ layer after layer against the int8 graph's own inputs, biases corrected, the
+# residual adds in float, and no quantization where int8 computes nothing (image input,
+# products only float ops read): the export defaults since Dec 21.
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
 # the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%
 # interval of about +-1.5 points, wider than the 1-point gate; on the whole split it is

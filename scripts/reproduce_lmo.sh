@@ -21,7 +21,7 @@
 # c0 + c1 |r|^2 in the estimated ray) on the separate validation root data/lmo_val (400 images of
 # their own scenes, never the test split) into the checkpoint, whose exports carry it
 # (docs/RESULTS.md, "The shipped LM-O model, Dec 21"). int8: the export defaults (portable
-# weights, GPTQ rounding, residual adds and boundaries in float), with the meshes' outlines
+# weights, sequential GPTQ rounding, residual adds and boundaries in float), with the meshes' outlines
 # for the tracker.
 # LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
