@@ -93,7 +93,9 @@ def quantize_with_accuracy_control(
     float_boundaries: bool = True,
 ) -> AccuracyAwareResult:
     """See module doc. `max_drop` in accuracy points (percent); `geometry`: the calibration
-    crops' (N, 3) geometry, for a model that reads it."""
+    crops' (N, 3) geometry, for a model that reads it. Every trial quantizes the model again,
+    with `rounding`: the default sequential rounding costs minutes per trial on the edge model,
+    "gptq" seconds."""
     fp32_acc = evaluate(fp32_path)
     exclude = list(default_float_nodes(fp32_path))
     res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,

@@ -26,7 +26,9 @@ H = X_q X_q^T) are what GPTQ then rounds; last, the layer's int32 bias takes the
 still off, E[W X - W_q X_q] per channel. Upstream layers' activation rounding is then partly
 compensated downstream. Fitted all at once (every layer against the same int8 inputs), the layers
 over-correct together: the edge model drifted 2.8-10.6 mm instead of 1.5. One after another,
-1.50 -> 1.26 mm (validation crops; docs/RESULTS.md).
+1.50 -> 1.31 mm (validation crops; docs/RESULTS.md). A conv without a bias input (the quantizer
+gives it no int32 bias to move; the edge model's `fine_proj`) keeps its mean error. Each layer
+costs one run of the int8 graph and one of the fp32 graph over the calibration crops.
 """
 
 from __future__ import annotations

@@ -187,7 +187,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         rounding: "sequential" (default): the convolutions' int8 weights fitted layer after
             layer to the int8 inputs the layers before them give them, fp32's outputs as the
             target, rounded with GPTQ, their biases corrected (export/gptq.py; the edge model's
-            test drift 1.62 -> 1.40 mm; one int8 graph run per layer: minutes on the edge model);
+            test drift 1.62 -> 1.40 mm; an int8 and an fp32 graph run per layer: minutes on
+            the edge model);
             "gptq": each layer rounded against fp32's own inputs (3.1 -> 2.1 mm against nearest);
             "nearest": each weight to its nearest grid point, ONNX Runtime's own.
         float_adds: add quantized activations in float (`adds_in_float`), so those adds compute

@@ -98,8 +98,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "calib-reader-zeros",
         "export/quantize.py",
-        "return {INPUT_IMAGE: self.images[sl].astype(np.float32),",
-        "return {INPUT_IMAGE: np.zeros_like(self.images[sl], dtype=np.float32),",
+        "feed = {INPUT_IMAGE: self.images[sl].astype(np.float32),",
+        "feed = {INPUT_IMAGE: np.zeros_like(self.images[sl], dtype=np.float32),",
         ["tests/export/test_export_onnx.py"],
         "the calibration reader (ArrayReader.get_next) feeds zeros instead of the images",
     ),
@@ -270,9 +270,9 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "quantize-methods-fall-back-to-minmax",
         "export/quantize.py",
-        "        quantize_static(str(pre), str(q), ArrayReader(images, obj_index),",
-        "        calib, cache = CalibrationMethod.MinMax, None\n"
-        "        quantize_static(str(pre), str(q), ArrayReader(images, obj_index),",
+        "            quantize_static(str(pre), str(q), ArrayReader(images, obj_index, geometry=geometry),",
+        "            calib, cache = CalibrationMethod.MinMax, None\n"
+        "            quantize_static(str(pre), str(q), ArrayReader(images, obj_index, geometry=geometry),",
         ["tests/export/test_export_onnx.py::test_percentile_and_entropy_clip_the_tails_minmax_keeps"],
         "percentile and entropy calibration silently quantize with MinMax ranges "
         "(the result still names the method asked for)",
@@ -337,8 +337,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "train-init-ignored",
         "poselectr/train.py",
-        "        init_from_checkpoint(model, cfg, tc.init)",
-        "        pass",
+        "        fresh = init_from_checkpoint(model, cfg, tc.init)",
+        "        fresh = []",
         ["tests/poselectr/test_train.py::test_init_starts_from_a_checkpoint_with_a_fresh_schedule"],
         "--init is ignored (init_from_checkpoint is never called)",
     ),
@@ -446,8 +446,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "gptq-not-applied",
         "export/quantize.py",
-        "            round_conv_weights(proto, pre_proto,",
-        "            (lambda *a: 0)(proto, pre_proto,",
+        "            round_conv_weights(proto, pre_proto, feeds)",
+        "            (lambda *a: 0)(proto, pre_proto, feeds)",
         ["tests/export/test_gptq.py"],
         "quantize_int8(rounding='gptq') writes the nearest-rounded file",
     ),
@@ -466,6 +466,14 @@ MUTANTS: list[Mutant] = [
         "            weights = weights",
         ["tests/export/test_gptq.py"],
         "sequential rounding rounds the fp32 weights, not those fitted to the int8 inputs",
+    ),
+    Mutant(
+        "int8-sequential-depthwise-transposed",
+        "export/gptq.py",
+        'np.einsum("ok,okm->om", w[live], c[live] - h[live])',
+        'np.einsum("ok,omk->om", w[live], c[live] - h[live])',
+        ["tests/export/test_gptq.py"],
+        "each depthwise channel's correction is taken through the transposed cross moment",
     ),
     Mutant(
         "int8-sequential-fp32-inputs",
@@ -518,8 +526,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "gptq-uses-the-dtype-range",
         "export/gptq.py",
-        "        lo, hi = np.maximum(zp - reach, info.min), np.minimum(zp + reach, info.max)",
-        "        lo, hi = np.full(out, float(info.min)), np.full(out, float(info.max))",
+        "    lo, hi = np.maximum(zp - reach, info.min), np.minimum(zp + reach, info.max)",
+        "    lo, hi = np.full(out, float(info.min)), np.full(out, float(info.max))",
         ["tests/export/test_gptq.py"],
         "GPTQ writes integers outside the quantizer's range: 7-bit weights leave 7 bits",
     ),

@@ -213,6 +213,25 @@ def test_the_sequential_target_maps_int8_inputs_to_the_fp32_outputs():
     np.testing.assert_allclose(same.target(damping=0.01), w.reshape(4, 6), atol=1e-12)
 
 
+def test_the_depthwise_target_is_each_channels_own_least_squares_fit():
+    """A depthwise conv's channel c reads only input channel c: its 9 weights are fitted to that
+    channel's fp32 output from that channel's int8 patches alone."""
+    from export.gptq import _Layer
+
+    rng = np.random.default_rng(4)
+    conv = helper.make_node("Conv", ["x", "w"], ["y"], name="dw", group=3, pads=[1, 1, 1, 1])
+    w = rng.normal(size=(3, 1, 3, 3))
+    x = rng.normal(size=(20, 3, 6, 6)).astype(np.float32)
+    # an int8 input that is not a symmetric distortion of the fp32 one: C - H is not symmetric
+    x_q = (x + 0.3 * np.roll(x, 1, axis=3) + 0.05 * rng.normal(size=x.shape)).astype(np.float32)
+    layer = _Layer(conv, w, depthwise=True)
+    layer.add(x, x_q)
+    cols, cols_q = (conv_patches(a, conv, (3, 3)).astype(np.float64) for a in (x, x_q))  # (3, 9, M)
+    for c in range(3):
+        best = np.linalg.lstsq(cols_q[c].T, w[c].reshape(9) @ cols[c], rcond=None)[0]
+        np.testing.assert_allclose(layer.target(damping=0.0)[c], best, rtol=1e-4, atol=1e-6)
+
+
 def _tensor_error(model, fp32, tensor, images, per_channel_mean=False):
     """Mean squared (or, per channel, mean) difference of one intermediate tensor, int8 vs fp32."""
     from export.gptq import _probe_session
