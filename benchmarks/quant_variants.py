@@ -56,12 +56,12 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
                      exclude: list[str] | None = None, per_channel: bool = True,
                      extra: dict | None = None, activation: str = "QUInt8", weights: str = "portable",
                      reduce_range: bool = False, rounding: str = "sequential", float_adds: bool = True,
-                     float_boundaries: bool = True) -> Path:
-    """export/quantize.py's recipe (QDQ, MinMax, u8 activations, portable per-channel weights,
+                     float_boundaries: bool = True, method: str = "mse") -> Path:
+    """export/quantize.py's recipe (QDQ, MSE ranges, u8 activations, portable per-channel weights,
     its default float nodes) with the given options changed: `quantize_int8` with those options."""
     from export.quantize import quantize_int8
 
-    quantize_int8(fp32, out, images, obj_index, exclude=exclude, per_channel=per_channel,
+    quantize_int8(fp32, out, images, obj_index, method, exclude=exclude, per_channel=per_channel,
                   activation_type=activation, op_types=op_types, extra_options=extra, weights=weights,
                   reduce_range=reduce_range, rounding=rounding, float_adds=float_adds,
                   float_boundaries=float_boundaries)
@@ -115,6 +115,8 @@ def variants(fp32: Path) -> dict[str, dict]:
         "gptq-rounding": {"doc": "each conv rounded by GPTQ against fp32's inputs, no bias "
                                  "correction (--int8-rounding gptq; the export of Dec 21, "
                                  "afternoon)", "kwargs": {"rounding": "gptq"}},
+        "minmax-ranges": {"doc": "each activation's whole calibration range (--calib-method minmax; "
+                                 "the export of Dec 21, evening)", "kwargs": {"method": "minmax"}},
         "nearest-rounding": {"doc": "each weight rounded to its nearest grid point (--int8-rounding "
                                     "nearest)", "kwargs": {"rounding": "nearest"}},
         "fused-adds": {"doc": "residual adds left to ONNX Runtime's QLinearAdd (--int8-adds fused)",

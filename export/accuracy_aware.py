@@ -87,7 +87,7 @@ def _quantized_source(producer: dict, tensor: str, hops: int = 3) -> str | None:
 
 def quantize_with_accuracy_control(
     fp32_path: Path, out_path: Path, images: np.ndarray, obj_index: np.ndarray,
-    evaluate: Evaluator, max_drop: float, method: str = "minmax", step: int = 2,
+    evaluate: Evaluator, max_drop: float, method: str = "mse", step: int = 2,
     max_trials: int = 12, reduce_range: bool = False, weights: str = "portable",
     geometry: np.ndarray | None = None, rounding: str = "sequential", float_adds: bool = True,
     float_boundaries: bool = True,

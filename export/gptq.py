@@ -207,7 +207,7 @@ def _layers(fp32: onnx.ModelProto, weights: set[str]) -> list[_Layer]:
     return layers
 
 
-def _probe_session(proto: onnx.ModelProto, tensors: list[str]):
+def probe_session(proto: onnx.ModelProto, tensors: list[str]):
     """An ONNX Runtime session of `proto` that also returns the named intermediate tensors."""
     import onnxruntime as ort
 
@@ -222,7 +222,7 @@ def _probe_session(proto: onnx.ModelProto, tensors: list[str]):
 def collect_hessians(fp32: onnx.ModelProto, layers: list[_Layer], feeds: Iterable[dict]) -> None:
     """Accumulate each layer's E[x x^T] over the calibration feeds, running the fp32 graph."""
     inputs = list(dict.fromkeys(layer.node.input[0] for layer in layers))
-    sess = _probe_session(fp32, inputs)
+    sess = probe_session(fp32, inputs)
     for feed in feeds:
         values = dict(zip(inputs, sess.run(inputs, feed)))
         for layer in layers:
@@ -310,7 +310,7 @@ def round_conv_weights(proto: onnx.ModelProto, fp32: onnx.ModelProto, feeds: Ite
     if not sequential:
         collect_hessians(fp32, layers, feeds)
     dq_of = {n.output[0]: n for n in proto.graph.node if n.op_type == "DequantizeLinear"}
-    fp32_sess = _probe_session(fp32, [layer.node.input[0] for layer in layers]) if sequential else None
+    fp32_sess = probe_session(fp32, [layer.node.input[0] for layer in layers]) if sequential else None
     rounded = 0
     for i, layer in enumerate(layers):
         dq, conv = quantized[layer.node.input[1]]
@@ -318,7 +318,7 @@ def round_conv_weights(proto: onnx.ModelProto, fp32: onnx.ModelProto, feeds: Ite
             progress(i + 1, len(layers), layer.node.name)
         weights = layer.weight.reshape(layer.weight.shape[0], -1)
         if sequential:
-            int8_sess = _probe_session(proto, [conv.input[0]])  # the int8 graph as re-rounded so far
+            int8_sess = probe_session(proto, [conv.input[0]])  # the int8 graph as re-rounded so far
             for feed in feeds:
                 layer.add(fp32_sess.run([layer.node.input[0]], feed)[0],
                           int8_sess.run([conv.input[0]], feed)[0])

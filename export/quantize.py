@@ -41,6 +41,10 @@ Then, on that final graph, the convolutions' weights are fitted again, one layer
 to the int8 inputs the layers before them give them (`rounding="sequential"`, the default): each
 layer's target is fp32's output, so it absorbs part of the rounding upstream, and its bias takes
 the mean error left. Edge model: 1.6 -> 1.4 mm on the test split.
+The activations' ranges (`method=`) are "mse" by default (export/mse_ranges.py): each tensor's
+range clipped where its own quantize-dequantize error on the calibration crops is least, not
+the whole range those crops reach (MinMax); 42 of the edge model's 66 activation steps shrank,
+to 0.62-1.00x. Edge model: 1.38 -> 1.23 mm on validation crops (docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -56,11 +60,12 @@ import numpy as np
 import onnx
 
 from export.gptq import round_conv_weights
+from export.mse_ranges import mse_ranges
 from runtime.errors import PoselectrError
 from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
 from runtime.model_file import read_metadata, set_metadata, write_model
 
-METHODS = ("minmax", "percentile", "entropy")
+METHODS = ("minmax", "percentile", "entropy", "mse")
 WEIGHT_SCHEMES = ("portable", "s8")
 ROUNDINGS = ("sequential", "gptq", "nearest")
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
@@ -153,7 +158,7 @@ def default_float_nodes(model_path: str | Path) -> list[str]:
 
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarray,
-                  obj_index: np.ndarray, method: str = "minmax",
+                  obj_index: np.ndarray, method: str = "mse",
                   exclude: Sequence[str] | None = None, percentile: float = 99.999, *,
                   per_channel: bool = True, activation_type: str = "QUInt8",
                   op_types: Sequence[str] | None = None,
@@ -169,7 +174,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         out_path: the int8 model, written atomically.
         images: (N, 3, S, S) float32 calibration crops, preprocessed as the runtime does.
         obj_index: (N,) int64 object indices of those crops.
-        method: "minmax", "percentile" or "entropy".
+        method: "mse" (default): each activation's range clipped to its least rounding error
+            (export/mse_ranges.py; the edge model's validation drift 1.38 -> 1.23 mm); "minmax": the
+            calibration crops' whole range, ONNX Runtime's own; "percentile" or "entropy".
         exclude: node names kept float; None means `default_float_nodes`.
         percentile: the kept percentile of `method="percentile"`.
         per_channel: 8-bit weights per output channel (default) or per tensor.
@@ -219,7 +226,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
     geometry = geometry if meta.crop_geometry else None
     exclude = list(default_float_nodes(fp32_path) if exclude is None else exclude)
     calib = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
-             "entropy": CalibrationMethod.Entropy}[method]
+             "entropy": CalibrationMethod.Entropy, "mse": CalibrationMethod.MinMax}[method]
     extra = {"ActivationSymmetric": False, "WeightSymmetric": True}
     if method == "percentile":
         extra["CalibPercentile"] = percentile
@@ -242,6 +249,10 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         if method == "entropy":
             cache = Path(tmp) / "ranges.json"
             _entropy_ranges(pre, Path(tmp), images, obj_index, cache, geometry=geometry)
+        elif method == "mse":
+            cache = Path(tmp) / "ranges.json"
+            mse_ranges(pre, ArrayReader(images, obj_index, geometry=geometry), Path(tmp), cache,
+                       list(op_types or OP_TYPES_TO_QUANTIZE))
         with _ClippedBiasWarningsDropped(weights == "portable"):
             quantize_static(str(pre), str(q), ArrayReader(images, obj_index, geometry=geometry),
                             quant_format=QuantFormat.QDQ,

@@ -39,7 +39,8 @@
 # images of their own scenes, never the test split) into the checkpoint, whose exports carry it
 # (docs/RESULTS.md, "An off-axis depth correction fitted on validation scenes").
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
-# with or without VNNI and on ARM; minmax over 256 validation crops; the convolutions' weights
+# with or without VNNI and on ARM; each activation's range clipped to its least rounding error
+# (MSE) on 256 calibration crops of the training split; the convolutions' weights
 # rounded by GPTQ layer after layer against the int8 graph's own inputs, biases corrected, the
 # residual adds in float, and no quantization where int8 computes nothing (image input,
 # products only float ops read): the export defaults since Dec 21.
@@ -79,7 +80,7 @@ $P eval --checkpoint runs/edge9/best.depth.pt --data data/synth --split test --o
 mkdir -p poselectr/assets
 cp runs/edge9/best.depth.pt poselectr/assets/edge.pt
 $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx --dynamic-batch \
-  --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-minmax}" \
+  --int8 --calib data/synth --calib-split train --calib-samples 256 --calib-method "${CALIB_METHOD:-mse}" \
   --models data/synth
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test \

@@ -21,8 +21,10 @@
 # c0 + c1 |r|^2 in the estimated ray) on the separate validation root data/lmo_val (400 images of
 # their own scenes, never the test split) into the checkpoint, whose exports carry it
 # (docs/RESULTS.md, "The shipped LM-O model, Dec 21"). int8: the export defaults (portable
-# weights, sequential GPTQ rounding, residual adds and boundaries in float), with the meshes' outlines
-# for the tracker.
+# weights, sequential GPTQ rounding, residual adds and boundaries in float) but MinMax activation
+# ranges: the shipped lmo.int8.onnx predates the MSE ranges default (on validation they take its
+# drift from 2.10 to 1.86 mm; the file is not re-exported yet), with the meshes' outlines for the
+# tracker.
 # LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
 # the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%
@@ -67,7 +69,7 @@ $P eval --checkpoint runs/lmo5/best.depth.pt --data data/lmo --split test --targ
 mkdir -p poselectr/assets
 cp runs/lmo5/best.depth.pt poselectr/assets/lmo.pt
 $P export --checkpoint poselectr/assets/lmo.pt --out poselectr/assets/lmo.onnx --dynamic-batch \
-  --int8 --calib data/lmo --calib-split train --calib-samples 256 --models data/lmo
+  --int8 --calib data/lmo --calib-split train --calib-samples 256 --models data/lmo --calib-method minmax
 $P eval --model poselectr/assets/lmo.int8.onnx --data data/lmo --split test \
   --targets test_targets_bop19.json --out runs/lmo5/eval_int8
 $P parity --checkpoint poselectr/assets/lmo.pt --onnx poselectr/assets/lmo.onnx \

@@ -524,6 +524,40 @@ MUTANTS: list[Mutant] = [
         "a Gemm output GELU reads is requantized because the GELU's output is: no float boundary",
     ),
     Mutant(
+        "mse-ranges-not-used",
+        "export/quantize.py",
+        '''            cache = Path(tmp) / "ranges.json"
+            mse_ranges(''',
+        '''            cache = None
+            mse_ranges(''',
+        ["tests/export/test_mse_ranges.py"],
+        "--calib-method mse computes its ranges but the quantizer keeps MinMax's",
+    ),
+    Mutant(
+        "mse-error-ignores-clipping",
+        "export/mse_ranges.py",
+        "    q = np.clip(np.round(values / scale) + zero_point, 0, levels - 1)",
+        "    q = np.round(values / scale) + zero_point",
+        ["tests/export/test_mse_ranges.py"],
+        "the round trip forgets the clip, so every range looks free of clipping error",
+    ),
+    Mutant(
+        "mse-sample-ignores-the-tensors-bounds",
+        "export/mse_ranges.py",
+        "    lo0, hi0 = bounds if bounds is not None else",
+        "    lo0, hi0 = (values.min(), values.max()) if bounds is None else",
+        ["tests/export/test_mse_ranges.py"],
+        "a sampled tensor is searched within the sample's bounds, not the whole tensor's",
+    ),
+    Mutant(
+        "mse-sample-follows-the-tensor-order",
+        "export/mse_ranges.py",
+        "    rngs = {n: np.random.default_rng([seed, zlib.crc32(n.encode())]) for n in names}",
+        "    rngs = dict.fromkeys(names, np.random.default_rng(seed))",
+        ["tests/export/test_mse_ranges.py"],
+        "one random stream for all tensors: each one's sample, and so the file, changes per process",
+    ),
+    Mutant(
         "gptq-uses-the-dtype-range",
         "export/gptq.py",
         "    lo, hi = np.maximum(zp - reach, info.min), np.minimum(zp + reach, info.max)",

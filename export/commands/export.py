@@ -21,7 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", type=Path, help="calibration set folder, or a BOP dataset root")
     p.add_argument("--calib-split", default="train", help="split of a BOP --calib dataset")
     p.add_argument("--calib-samples", type=int, default=256, help="calibration crops (0: all)")
-    p.add_argument("--calib-method", default="minmax", choices=["minmax", "percentile", "entropy"])
+    p.add_argument("--calib-method", default="mse", choices=["mse", "minmax", "percentile", "entropy"],
+                   help="activation ranges: mse (default) clips each to its least rounding error "
+                        "on the calibration crops; minmax keeps their whole range")
     p.add_argument("--int8-weights", default="portable", choices=["portable", "s8"],
                    help="portable (default): uint8 GEMM weights, exact on every CPU; s8: int8 "
                         "weights everywhere, for VNNI x86-64 or ARM targets only: it saturates "

@@ -106,10 +106,12 @@ def test_int8_quantizes_convs_keeps_head_output_float_and_checks_calibration(exp
     assert "image" not in _activation_scales(res.path)  # the stem reads it in float (float boundaries)
     # The calibration crops set the ranges (MinMax): the network input's scale, where the
     # quantizer's graph keeps it, is their span.
-    full = quantize_int8(path, tmp_path / "q.onnx", imgs, np.zeros(8, np.int64), float_boundaries=False)
+    full = quantize_int8(path, tmp_path / "q.onnx", imgs, np.zeros(8, np.int64), "minmax",
+                         float_boundaries=False)
     scale = _activation_scales(full.path)["image"]
     assert scale == pytest.approx((imgs.max() - min(imgs.min(), 0.0)) / 255.0, rel=1e-3)
-    other = quantize_int8(path, tmp_path / "x4.onnx", imgs * 4, np.zeros(8, np.int64), float_boundaries=False)
+    other = quantize_int8(path, tmp_path / "x4.onnx", imgs * 4, np.zeros(8, np.int64), "minmax",
+                          float_boundaries=False)
     assert _activation_scales(other.path)["image"] == pytest.approx(4 * scale, rel=1e-3)
     with pytest.raises(PoselectrError, match="empty"):
         quantize_int8(path, tmp_path / "x.onnx", imgs[:0], np.zeros(0, np.int64))

@@ -234,10 +234,10 @@ def test_the_depthwise_target_is_each_channels_own_least_squares_fit():
 
 def _tensor_error(model, fp32, tensor, images, per_channel_mean=False):
     """Mean squared (or, per channel, mean) difference of one intermediate tensor, int8 vs fp32."""
-    from export.gptq import _probe_session
+    from export.gptq import probe_session
 
     feed = {INPUT_IMAGE: images, INPUT_OBJECT: np.zeros(len(images), np.int64)}
-    a, b = (_probe_session(onnx.load(str(p)), [tensor]).run([tensor], feed)[0] for p in (model, fp32))
+    a, b = (probe_session(onnx.load(str(p)), [tensor]).run([tensor], feed)[0] for p in (model, fp32))
     return np.abs((a - b).mean(axis=(0, 2, 3))) if per_channel_mean else float(np.mean((a - b) ** 2))
 
 
