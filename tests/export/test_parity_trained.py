@@ -59,13 +59,14 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     # the benchmark test split; the Dec 18 one read 56.8% on these crops, the Dec 17 model 52.2%;
     # the Dec 16 one, 42.7% on the test split, or an untrained one would fail).
     assert b["pytorch"]["mean_accuracy"] >= 54.0, b["pytorch"]["mean_accuracy"]
-    # and its int8 file (sequential GPTQ rounding, float boundaries) drifts 1.33 mm on these
-    # crops on an AVX2 host; GPTQ against fp32's inputs read 1.53, the same weights with the
+    # and its int8 file (MSE activation ranges, sequential GPTQ rounding, float boundaries)
+    # drifts 1.19 mm on these crops on an AVX2 host; with MinMax ranges 1.33, GPTQ against
+    # fp32's inputs 1.53, the same weights with the
     # image and the float ops' inputs requantized 2.10, nearest rounding 2.95 (the Dec 17 file's
     # int8 weights saturated there: 9.8 mm; the goal is 1 mm). With portable weights the drift
     # moved by under 0.1 mm between the x86-64 hosts so far, so this bound fails a file that has
     # lost any of those gains.
-    assert int8["drift"]["all"]["add_mm_mean"] < 1.45, int8["drift"]["all"]
+    assert int8["drift"]["all"]["add_mm_mean"] < 1.30, int8["drift"]["all"]
 
 
 @pytest.mark.slow
