@@ -9,7 +9,8 @@ crops, searched over fractions of the MinMax range, and hands the ranges to ONNX
 quantizer as its calibration cache.
 At 8 bits the optimum clips little (a heavy-tailed tensor keeps ~0.9 of its maximum, and a few
 far outliers are kept whole: clipping them costs more than the coarser step), but it clips
-nearly every tensor: on the trained edge model 42 of 66 activation steps shrank (0.62-1.00x) and
+every tensor with both signs: on the trained edge model those 42 of 66 activation steps shrank
+(0.62-1.00x; the non-negative ReLU6 / ReLU outputs, at [0, 6] and [0, 1], kept theirs) and
 the int8 file's mean ADD drift from PyTorch fell from 1.38 to 1.23 mm on 1,500 validation crops
 (docs/RESULTS.md). The error is estimated on a random sample of each tensor; two samples gave
 1.17 and 1.23 mm, so the estimate is that noisy.
@@ -83,7 +84,8 @@ def mse_ranges(model: Path, reader, tmp: Path, cache: Path, op_types: list[str],
     Args:
         model: the float model to be quantized (after `quant_pre_process`).
         reader: an ONNX Runtime CalibrationDataReader of the calibration feeds; read twice
-            (rewound in between): once for the tensors and their MinMax ranges, once for values.
+            (rewound in between): once by ONNX Runtime's calibrator, for the names of the
+            tensors it ranges (its MinMax ranges are not used), once for their values.
         tmp: a scratch folder for the calibrator's augmented model.
         cache: the calibration cache to write (pass it to quantize_static).
         op_types: the op types being quantized (the calibrator ranges their tensors).
@@ -107,11 +109,9 @@ def mse_ranges(model: Path, reader, tmp: Path, cache: Path, op_types: list[str],
                                    extra_options={"symmetric": False})
     calibrator.collect_data(reader)
     names = list(calibrator.compute_data().data)
+    del calibrator  # its session, before the probe's
     reader.rewind()
-    proto = onnx.load(str(model))
-    inputs = {i.name for i in proto.graph.input}
-    names = [n for n in names if n not in inputs] + [n for n in names if n in inputs]
-    session = probe_session(proto, names)
+    session = probe_session(onnx.load(str(model)), names)
     feeds = list(iter(reader.get_next, None))
     # one stream per tensor, seeded by its name: the calibrator lists its tensors in an order
     # that changes from process to process, and the ranges must not

@@ -231,6 +231,11 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
     if method == "percentile":
         extra["CalibPercentile"] = percentile
     extra.update(extra_options or {})
+    if method == "mse" and (extra.get("ActivationSymmetric") or extra.get("SmoothQuant")):
+        # the search scores asymmetric uint8 grids; ORT would widen a symmetric one, and
+        # SmoothQuant recomputes the ranges with MinMax over the cache
+        raise PoselectrError("the mse calibration fits asymmetric activation ranges: drop "
+                             "ActivationSymmetric / SmoothQuant, or use method='minmax'")
     if weights not in WEIGHT_SCHEMES:
         raise PoselectrError(f"unknown int8 weight scheme {weights!r}; use {' or '.join(WEIGHT_SCHEMES)}")
     if weights == "portable":

@@ -22,9 +22,9 @@
 # their own scenes, never the test split) into the checkpoint, whose exports carry it
 # (docs/RESULTS.md, "The shipped LM-O model, Dec 21"). int8: the export defaults (portable
 # weights, sequential GPTQ rounding, residual adds and boundaries in float) but MinMax activation
-# ranges: the shipped lmo.int8.onnx predates the MSE ranges default (on validation they take its
-# drift from 2.10 to 1.86 mm; the file is not re-exported yet), with the meshes' outlines for the
-# tracker.
+# ranges: the shipped lmo.int8.onnx predates the MSE ranges default (on validation an earlier,
+# not reproducible version of them took its drift from 2.10 to 1.86 mm; the file is not
+# re-exported yet), with the meshes' outlines for the tracker.
 # LMO_MODELS points at a BOP models folder of LM-O (default: the copy beside this project).
 # Parity gate: the whole test split, not a subset of 800 crops. int8 moves a few percent of
 # the crops across the 0.1 d threshold each way, so on 800 crops the net change has a 95%

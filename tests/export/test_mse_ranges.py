@@ -140,3 +140,51 @@ def test_the_ranges_do_not_depend_on_the_process(tmp_path, pose_graph):
                        check=True, env={**__import__("os").environ, "PYTHONHASHSEED": hash_seed})
         outs.append(out.read_bytes())
     assert outs[0] == outs[1] == outs[2]
+
+
+def test_the_ranges_do_not_depend_on_the_calibrators_tensor_order(tmp_path, pose_graph, monkeypatch):
+    """The same ranges whatever order ONNX Runtime's calibrator lists its tensors in."""
+    import onnxruntime.quantization.calibrate as calibrate
+
+    from export.mse_ranges import mse_ranges
+    from export.quantize import OP_TYPES_TO_QUANTIZE, ArrayReader
+
+    rng = np.random.default_rng(7)
+    fp32 = tmp_path / "m.onnx"
+    _conv_model(pose_graph, fp32, rng)
+    calib = rng.standard_t(2, size=(64, 3, SIZE, SIZE)).astype(np.float32)
+
+    def ranges(order):
+        create = calibrate.create_calibrator
+
+        def reordered(*args, **kwargs):
+            calibrator = create(*args, **kwargs)
+            compute = calibrator.compute_data
+
+            def listed():
+                data = compute()
+                return calibrate.TensorsData(data.calibration_method,
+                                             {k: data.data[k] for k in order(list(data.data))})
+            calibrator.compute_data = listed
+            return calibrator
+        monkeypatch.setattr(calibrate, "create_calibrator", reordered)
+        reader = ArrayReader(calib, np.zeros(64, np.int64))
+        # a small sample, so a different draw would move the ranges
+        found = mse_ranges(fp32, reader, tmp_path, tmp_path / "c.json", list(OP_TYPES_TO_QUANTIZE), samples=2048)
+        monkeypatch.undo()
+        return found
+
+    forward, backward = ranges(lambda names: names), ranges(lambda names: names[::-1])
+    assert len(forward) >= 3 and forward == backward
+
+
+def test_mse_refuses_options_that_change_the_grid(tmp_path, pose_graph):
+    from runtime.errors import PoselectrError
+
+    fp32 = tmp_path / "m.onnx"
+    _conv_model(pose_graph, fp32, np.random.default_rng(8))
+    calib = np.zeros((4, 3, SIZE, SIZE), np.float32)
+    for option in ("ActivationSymmetric", "SmoothQuant"):
+        with pytest.raises(PoselectrError, match="asymmetric activation ranges"):
+            quantize_int8(fp32, tmp_path / "x.onnx", calib, np.zeros(4, np.int64), "mse",
+                          extra_options={option: True})
