@@ -95,13 +95,28 @@ def quantize_with_accuracy_control(
     """See module doc. `max_drop` in accuracy points (percent); `geometry`: the calibration
     crops' (N, 3) geometry, for a model that reads it. Every trial quantizes the model again,
     with `rounding`: the default sequential rounding costs minutes per trial on the edge model,
-    "gptq" seconds."""
+    "gptq" seconds. The activation ranges (`method="mse"`) are fitted once, for every trial."""
+    scratch = tempfile.TemporaryDirectory()
+    ranges_cache = Path(scratch.name) / "ranges.json"
+
+    def quantize(exclude: list[str]) -> QuantizeResult:
+        return quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
+                             reduce_range=reduce_range, weights=weights, geometry=geometry,
+                             rounding=rounding, float_adds=float_adds,
+                             float_boundaries=float_boundaries, ranges_cache=ranges_cache)
+
+    with scratch:
+        return _fall_back_until_within_budget(fp32_path, out_path, images, obj_index, evaluate,
+                                              max_drop, step, max_trials, geometry, quantize)
+
+
+def _fall_back_until_within_budget(fp32_path: Path, out_path: Path, images: np.ndarray,
+                                   obj_index: np.ndarray, evaluate: Evaluator, max_drop: float,
+                                   step: int, max_trials: int, geometry: np.ndarray | None,
+                                   quantize: Callable[[list[str]], QuantizeResult]) -> AccuracyAwareResult:
     fp32_acc = evaluate(fp32_path)
     exclude = list(default_float_nodes(fp32_path))
-    res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
-                        reduce_range=reduce_range, weights=weights, geometry=geometry,
-                        rounding=rounding, float_adds=float_adds,
-                        float_boundaries=float_boundaries)
+    res = quantize(exclude)
     acc = evaluate(out_path)
     trials = [{"excluded": len(exclude), "accuracy": acc}]
     fell_back: list[str] = []
@@ -115,10 +130,7 @@ def quantize_with_accuracy_control(
         batch, ranking = ranking[:step], ranking[step:]
         fell_back += batch
         exclude += batch
-        res = quantize_int8(fp32_path, out_path, images, obj_index, method, exclude,
-                            reduce_range=reduce_range, weights=weights, geometry=geometry,
-                            rounding=rounding, float_adds=float_adds,
-                            float_boundaries=float_boundaries)
+        res = quantize(exclude)
         acc = evaluate(out_path)
         trials.append({"excluded": len(exclude), "accuracy": acc, "fell_back": batch})
     return AccuracyAwareResult(res, fp32_acc, acc, fell_back, trials)

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import logging
 import re
+import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -165,7 +166,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
                   extra_options: dict | None = None, reduce_range: bool = False,
                   weights: str = "portable", geometry: np.ndarray | None = None,
                   rounding: str = "sequential", float_adds: bool = True,
-                  float_boundaries: bool = True,
+                  float_boundaries: bool = True, ranges_cache: Path | None = None,
                   progress: Callable[[int, int, str], None] | None = None) -> QuantizeResult:
     """Statically quantize an exported fp32 model; the metadata is carried over (precision int8).
 
@@ -203,6 +204,10 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         float_boundaries: no quantization where int8 computes nothing (`boundaries_in_float`):
             the image input, and the Gemm/MatMul outputs that only float ops read (the edge
             model's drift 2.1 -> 1.6 mm at the same speed); False keeps the quantizer's graph.
+        ranges_cache: with `method="mse"`, a file for the activation ranges: read where it
+            exists, written where it does not. The ranges depend on the fp32 model, the
+            calibration crops and `op_types` only (not on `exclude`), so an export that
+            re-quantizes one model with other float nodes (accuracy_aware) fits them once.
         progress: called with (layer, layers, name) as `rounding="sequential"` fits each layer.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -254,10 +259,14 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         if method == "entropy":
             cache = Path(tmp) / "ranges.json"
             _entropy_ranges(pre, Path(tmp), images, obj_index, cache, geometry=geometry)
+        elif method == "mse" and ranges_cache is not None and Path(ranges_cache).exists():
+            cache = Path(ranges_cache)
         elif method == "mse":
             cache = Path(tmp) / "ranges.json"
             mse_ranges(pre, ArrayReader(images, obj_index, geometry=geometry), Path(tmp), cache,
                        list(op_types or OP_TYPES_TO_QUANTIZE))
+            if ranges_cache is not None:
+                shutil.copyfile(cache, ranges_cache)
         with _ClippedBiasWarningsDropped(weights == "portable"):
             quantize_static(str(pre), str(q), ArrayReader(images, obj_index, geometry=geometry),
                             quant_format=QuantFormat.QDQ,

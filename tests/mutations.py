@@ -550,6 +550,14 @@ MUTANTS: list[Mutant] = [
         "a sampled tensor is searched within the sample's bounds, not the whole tensor's",
     ),
     Mutant(
+        "mse-ranges-cache-never-read",
+        "export/quantize.py",
+        '        elif method == "mse" and ranges_cache is not None and Path(ranges_cache).exists():',
+        '        elif method == "mse" and ranges_cache is not None and False:',
+        ["tests/export/test_accuracy_aware.py::test_the_activation_ranges_are_fitted_once_for_every_trial"],
+        "accuracy_aware fits the same activation ranges again on every trial",
+    ),
+    Mutant(
         "mse-sample-follows-the-tensor-order",
         "export/mse_ranges.py",
         "    rngs = {n: np.random.default_rng([seed, zlib.crc32(n.encode())]) for n in names}",

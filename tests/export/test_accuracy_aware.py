@@ -102,3 +102,34 @@ def test_drift_budget_scores_pose_drift_against_fp32(small_bop, tmp_path):
     quantize_int8(fp32, int8, imgs, np.arange(8) % 3, "minmax")
     drift_mm = -evaluate(int8)
     assert np.isfinite(drift_mm) and drift_mm > 1e-4  # random weights: small, never zero
+
+
+def test_the_activation_ranges_are_fitted_once_for_every_trial(tmp_path, monkeypatch):
+    """Trials differ in their float nodes only, and the MSE ranges do not depend on those: the
+    loop fits them once, and a file quantized from the kept ranges is the one fitted afresh."""
+    import export.quantize as quantize
+    from export.quantize import default_float_nodes, quantize_int8
+
+    fp32, imgs = _tiny_export(tmp_path, seed=3)
+    idx = np.zeros(8, np.int64)
+    fits = []
+    fit = quantize.mse_ranges
+
+    def counted(*args, **kwargs):
+        fits.append(1)
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(quantize, "mse_ranges", counted)
+    res = quantize_with_accuracy_control(fp32, tmp_path / "m.int8.onnx", imgs, idx,
+                                         lambda path: 50.0 if path == fp32 else 40.0,
+                                         max_drop=0.0, step=2, max_trials=3)
+    assert len(res.trials) == 4 and len(fits) == 1
+
+    exclude = list(default_float_nodes(fp32))
+    cache = tmp_path / "ranges.json"
+    kw = {"rounding": "nearest", "ranges_cache": cache}
+    quantize_int8(fp32, tmp_path / "a.onnx", imgs, idx, "mse", exclude, **kw)  # writes the cache
+    quantize_int8(fp32, tmp_path / "b.onnx", imgs, idx, "mse", exclude, **kw)  # reads it
+    quantize_int8(fp32, tmp_path / "c.onnx", imgs, idx, "mse", exclude, rounding="nearest")
+    assert cache.exists() and len(fits) == 3
+    assert (tmp_path / "b.onnx").read_bytes() == (tmp_path / "c.onnx").read_bytes()
