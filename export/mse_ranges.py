@@ -11,21 +11,24 @@ At 8 bits the optimum clips little (a heavy-tailed tensor keeps ~0.9 of its maxi
 far outliers are kept whole: clipping them costs more than the coarser step), but it clips
 every tensor with both signs: on the trained edge model those 42 of 66 activation steps shrank
 (0.62-1.00x; the non-negative ReLU6 / ReLU outputs, at [0, 6] and [0, 1], kept theirs) and
-the int8 file's mean ADD drift from PyTorch fell from 1.38 to 1.23 mm on 1,500 validation crops
-(docs/RESULTS.md). The error is estimated on a random sample of each tensor; two samples gave
-1.17 and 1.23 mm, so the estimate is that noisy.
+the int8 file's mean ADD drift from PyTorch fell from 1.38 to 1.17 mm on 1,500 validation crops
+(docs/RESULTS.md).
+The error is measured on every value of every calibration crop, through a fine histogram of each
+tensor over its MinMax range (`BINS` bins, each held as its count and the mean of its values: a
+bin is 1/128 of the coarsest step, so the histogram's error is the exact error to well under
+1%). An earlier version measured it on a random sample of each tensor, and two samples gave
+1.17 and 1.23 mm: the exact error makes the file a function of the calibration crops alone.
 """
 
 from __future__ import annotations
 
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 # fractions of the MinMax bound tried for each side: fine near 1, where most optima lie
 SHRINK = np.unique(np.concatenate([np.linspace(0.05, 0.5, 10), np.linspace(0.5, 1.0, 51)]))
-SAMPLES_PER_TENSOR = 262_144  # random values kept per tensor across the calibration crops
+BINS = 1 << 15  # histogram bins per tensor over its MinMax range: 128 per step of the full range
 
 
 def round_trip(values: np.ndarray, lo: float, hi: float, levels: int = 256) -> np.ndarray:
@@ -45,23 +48,23 @@ def round_trip(values: np.ndarray, lo: float, hi: float, levels: int = 256) -> n
     return (q - zero_point) * scale
 
 
-def _error(values: np.ndarray, lo: float, hi: float) -> float:
-    return float(np.mean((round_trip(values, lo, hi) - values) ** 2))
+def _error(values: np.ndarray, lo: float, hi: float, weights: np.ndarray | None) -> float:
+    return float(np.average((round_trip(values, lo, hi) - values) ** 2, weights=weights))
 
 
 def mse_range(values: np.ndarray, bounds: tuple[float, float] | None = None,
-              rounds: int = 3) -> tuple[float, float]:
+              weights: np.ndarray | None = None, rounds: int = 3) -> tuple[float, float]:
     """The uint8 range [lo, hi] with the least quantization MSE over `values`.
 
     Each bound is searched over `SHRINK` fractions of the MinMax bound; with both signs present,
     the two are searched in turn, `rounds` times. The MinMax range itself is a candidate.
-    The error is measured on `values` only: a sample that lacks the tensor's rare extremes
-    also lacks their clipping error, so it clips a little more than the whole tensor would.
 
     Args:
-        values: (N,) float samples of the tensor.
-        bounds: the whole tensor's MinMax range (min, max) where `values` are a sample of it,
-            whose fractions are searched; None: that of `values`.
+        values: (N,) float values of the tensor, or the points of its histogram.
+        bounds: the whole tensor's MinMax range (min, max), whose fractions are searched;
+            None: that of `values`.
+        weights: (N,) how many of the tensor's values each of `values` stands for (a
+            histogram's counts); None: one each.
     Returns:
         (lo, hi), lo <= 0 <= hi.
     """
@@ -71,25 +74,54 @@ def mse_range(values: np.ndarray, bounds: tuple[float, float] | None = None,
     lo, hi = lo0, hi0
     for _ in range(rounds if lo0 < 0 < hi0 else 1):
         if hi0 > 0:
-            hi = min((hi0 * f for f in SHRINK), key=lambda h: _error(values, lo, h))
+            hi = min((hi0 * f for f in SHRINK), key=lambda h: _error(values, lo, h, weights))
         if lo0 < 0:
-            lo = min((lo0 * f for f in SHRINK), key=lambda v: _error(values, v, hi))
+            lo = min((lo0 * f for f in SHRINK), key=lambda v: _error(values, v, hi, weights))
     return lo, hi
 
 
+class Histogram:
+    """A tensor's values over [lo, hi] as `bins` equal bins, each its count and its values' sum.
+
+    Values outside [lo, hi] (the calibrator's bounds, from another session: equal up to float
+    rounding) go to the end bins.
+    """
+
+    def __init__(self, lo: float, hi: float, bins: int = BINS):
+        self.lo, self.hi, self.bins = float(lo), float(hi), bins
+        self.counts = np.zeros(bins)
+        self.sums = np.zeros(bins)
+
+    def add(self, values: np.ndarray) -> None:
+        """Adds (...) float values."""
+        flat = np.asarray(values, dtype=np.float64).ravel()
+        if self.hi <= self.lo:  # one value everywhere: one bin
+            index = np.zeros(flat.size, np.int64)
+        else:
+            index = np.clip(((flat - self.lo) * (self.bins / (self.hi - self.lo))).astype(np.int64),
+                            0, self.bins - 1)
+        self.counts += np.bincount(index, minlength=self.bins)
+        self.sums += np.bincount(index, weights=flat, minlength=self.bins)
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(M,) the mean value of each occupied bin and (M,) its count."""
+        occupied = self.counts > 0
+        return self.sums[occupied] / self.counts[occupied], self.counts[occupied]
+
+
 def mse_ranges(model: Path, reader, tmp: Path, cache: Path, op_types: list[str],
-               samples: int = SAMPLES_PER_TENSOR, seed: int = 0) -> dict[str, tuple[float, float]]:
+               bins: int = BINS) -> dict[str, tuple[float, float]]:
     """MSE ranges of every tensor ONNX Runtime's calibrator would range, written as its cache.
 
     Args:
         model: the float model to be quantized (after `quant_pre_process`).
         reader: an ONNX Runtime CalibrationDataReader of the calibration feeds; read twice
             (rewound in between): once by ONNX Runtime's calibrator, for the names of the
-            tensors it ranges (its MinMax ranges are not used), once for their values.
+            tensors it ranges and their MinMax bounds, once for their values.
         tmp: a scratch folder for the calibrator's augmented model.
         cache: the calibration cache to write (pass it to quantize_static).
         op_types: the op types being quantized (the calibrator ranges their tensors).
-        samples: values kept per tensor, drawn uniformly from every batch.
+        bins: histogram bins per tensor.
     Returns:
         {tensor name: (lo, hi)}.
     """
@@ -108,24 +140,20 @@ def mse_ranges(model: Path, reader, tmp: Path, cache: Path, op_types: list[str],
                                    calibrate_method=CalibrationMethod.MinMax,
                                    extra_options={"symmetric": False})
     calibrator.collect_data(reader)
-    names = list(calibrator.compute_data().data)
+    bounds = {name: (min(float(np.min(data.range_value[0])), 0.0), max(float(np.max(data.range_value[1])), 0.0))
+              for name, data in calibrator.compute_data().data.items()}
     del calibrator  # its session, before the probe's
     reader.rewind()
+    names = sorted(bounds)
     session = probe_session(onnx.load(str(model)), names)
-    feeds = list(iter(reader.get_next, None))
-    # one stream per tensor, seeded by its name: the calibrator lists its tensors in an order
-    # that changes from process to process, and the ranges must not
-    rngs = {n: np.random.default_rng([seed, zlib.crc32(n.encode())]) for n in names}
-    per_feed = max(1, samples // max(len(feeds), 1))
-    kept: dict[str, list[np.ndarray]] = {n: [] for n in names}
-    bounds = dict.fromkeys(names, (0.0, 0.0))
-    for feed in feeds:
+    histograms = {n: Histogram(*bounds[n], bins) for n in names}
+    for feed in iter(reader.get_next, None):
         for name, value in zip(names, session.run(names, feed)):
-            flat = np.asarray(value, dtype=np.float32).ravel()
-            kept[name].append(flat[rngs[name].integers(0, flat.size, min(per_feed, flat.size))])
-            lo, hi = bounds[name]
-            bounds[name] = (min(lo, float(flat.min())), max(hi, float(flat.max())))
-    ranges = {n: mse_range(np.concatenate(v), bounds[n]) for n, v in kept.items() if v}
+            histograms[name].add(value)
+    ranges = {}
+    for name, histogram in histograms.items():
+        points, counts = histogram.points()
+        ranges[name] = mse_range(points, bounds[name], weights=counts)
     save_tensors_data(TensorsData(CalibrationMethod.MinMax, {
         n: TensorData(lowest=np.float32(lo), highest=np.float32(hi)) for n, (lo, hi) in ranges.items()}),
         cache)

@@ -42,9 +42,9 @@ to the int8 inputs the layers before them give them (`rounding="sequential"`, th
 layer's target is fp32's output, so it absorbs part of the rounding upstream, and its bias takes
 the mean error left. Edge model: 1.6 -> 1.4 mm on the test split.
 The activations' ranges (`method=`) are "mse" by default (export/mse_ranges.py): each tensor's
-range clipped where its own quantize-dequantize error on the calibration crops is least, not
-the whole range those crops reach (MinMax); 42 of the edge model's 66 activation steps shrank,
-to 0.62-1.00x. Edge model: 1.38 -> 1.23 mm on validation crops (docs/RESULTS.md).
+range clipped where its own quantize-dequantize error on every value of the calibration crops
+is least, not the whole range those crops reach (MinMax); 42 of the edge model's 66 activation
+steps shrank, to 0.62-1.00x. Edge model: 1.38 -> 1.17 mm on validation crops (docs/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -176,7 +176,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         images: (N, 3, S, S) float32 calibration crops, preprocessed as the runtime does.
         obj_index: (N,) int64 object indices of those crops.
         method: "mse" (default): each activation's range clipped to its least rounding error
-            (export/mse_ranges.py; the edge model's validation drift 1.38 -> 1.23 mm); "minmax": the
+            (export/mse_ranges.py; the edge model's validation drift 1.38 -> 1.17 mm); "minmax": the
             calibration crops' whole range, ONNX Runtime's own; "percentile" or "entropy".
         exclude: node names kept float; None means `default_float_nodes`.
         percentile: the kept percentile of `method="percentile"`.

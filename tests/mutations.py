@@ -547,7 +547,7 @@ MUTANTS: list[Mutant] = [
         "    lo0, hi0 = bounds if bounds is not None else",
         "    lo0, hi0 = (values.min(), values.max()) if bounds is None else",
         ["tests/export/test_mse_ranges.py"],
-        "a sampled tensor is searched within the sample's bounds, not the whole tensor's",
+        "a histogram is searched within its points' bounds, not the whole tensor's",
     ),
     Mutant(
         "mse-ranges-cache-never-read",
@@ -558,12 +558,20 @@ MUTANTS: list[Mutant] = [
         "accuracy_aware fits the same activation ranges again on every trial",
     ),
     Mutant(
-        "mse-sample-follows-the-tensor-order",
+        "mse-histogram-counts-ignored",
         "export/mse_ranges.py",
-        "    rngs = {n: np.random.default_rng([seed, zlib.crc32(n.encode())]) for n in names}",
-        "    rngs = dict.fromkeys(names, np.random.default_rng(seed))",
+        "        ranges[name] = mse_range(points, bounds[name], weights=counts)",
+        "        ranges[name] = mse_range(points, bounds[name])",
         ["tests/export/test_mse_ranges.py"],
-        "one random stream for all tensors: each one's sample, and so the file, changes per process",
+        "every occupied histogram bin weighs the same, so a sparse tail keeps its whole range",
+    ),
+    Mutant(
+        "mse-histogram-keeps-the-last-batch",
+        "export/mse_ranges.py",
+        "        self.counts += np.bincount(index, minlength=self.bins)",
+        "        self.counts = np.bincount(index, minlength=self.bins).astype(float)",
+        ["tests/export/test_mse_ranges.py"],
+        "each calibration batch replaces the counts of the batches before it",
     ),
     Mutant(
         "gptq-uses-the-dtype-range",

@@ -6,7 +6,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from export.mse_ranges import SHRINK, mse_range, round_trip
+from export.mse_ranges import SHRINK, Histogram, mse_range, round_trip
 from export.quantize import quantize_int8
 from runtime.metadata import INPUT_IMAGE, INPUT_OBJECT
 
@@ -70,6 +70,33 @@ def test_a_signed_tensor_gets_each_side_and_is_never_worse_than_minmax():
     assert mse_range(const) == (0.0, 2.5)
 
 
+def test_the_histogram_measures_the_error_of_every_value():
+    """A tensor's histogram (bin means, counts) gives the same round-trip error as all its
+    values, for ranges that clip and ranges that do not, and the same MSE range."""
+    rng = np.random.default_rng(9)
+    x = np.concatenate([np.maximum(rng.standard_t(3, size=200_000), 0.0),  # ReLU: a spike at 0
+                        -0.2 * np.abs(rng.normal(size=50_000))])
+    hist = Histogram(x.min(), x.max())
+    for part in np.array_split(x, 7):  # added batch by batch, as the calibration crops come
+        hist.add(part.astype(np.float32))
+    points, counts = hist.points()
+    assert counts.sum() == x.size
+    for lo, hi in [(x.min(), x.max()), (0.5 * x.min(), 0.3 * x.max()), (-0.05, 4.0)]:
+        exact = _mse(x.astype(np.float32).astype(np.float64), lo, hi)
+        assert np.average((round_trip(points, lo, hi) - points) ** 2, weights=counts) == pytest.approx(exact, rel=0.01)
+    assert mse_range(points, (x.min(), x.max()), weights=counts) == pytest.approx(mse_range(x), rel=0.011)
+    unweighted = mse_range(points, (x.min(), x.max()))
+    assert unweighted[1] > 1.1 * mse_range(x)[1]  # the counts are what the range rests on
+
+
+def test_a_tensor_of_one_value_has_one_bin():
+    hist = Histogram(0.0, 0.0)
+    hist.add(np.zeros((2, 5)))
+    points, counts = hist.points()
+    assert points.tolist() == [0.0] and counts.tolist() == [10]
+    assert mse_range(points, (0.0, 0.0), weights=counts) == (0.0, 0.0)
+
+
 def _conv_model(write, path, rng):
     """image (N,3,16,16) -> 3x3 conv (16) -> Relu -> 3x3 conv (12) -> mean -> (N,12)."""
     w1 = rng.normal(size=(16, 3, 3, 3)) * 0.3
@@ -116,13 +143,14 @@ def test_the_int8_file_takes_the_mse_ranges_and_they_round_its_tensors_closer(tm
     ranges = {m: _relu_range(p) for m, p in files.items()}
     assert ranges["minmax"][1] == pytest.approx(relu.max(), rel=1e-3)
     assert ranges["mse"][1] < 0.95 * ranges["minmax"][1]
-    assert ranges["mse"][1] == pytest.approx(mse_range(relu)[1], rel=0.05)  # a sample of the same
+    assert ranges["mse"][1] == pytest.approx(mse_range(relu)[1], rel=0.011)  # every value's, or a neighbour
     assert _mse(relu, *ranges["mse"]) < 0.95 * _mse(relu, *ranges["minmax"])
 
 
 def test_the_ranges_do_not_depend_on_the_process(tmp_path, pose_graph):
     """The same export twice gives the same file: string hashing changes per process, and with
     it the order the calibrator lists its tensors in; each tensor's sample must not follow it."""
+    import os
     import subprocess
     import sys
 
@@ -137,7 +165,7 @@ def test_the_ranges_do_not_depend_on_the_process(tmp_path, pose_graph):
     for hash_seed in ("1", "2", "3"):
         out = tmp_path / f"q{hash_seed}.onnx"
         subprocess.run([sys.executable, "-c", code, str(fp32), str(out), str(tmp_path / "calib.npy")],
-                       check=True, env={**__import__("os").environ, "PYTHONHASHSEED": hash_seed})
+                       check=True, env={**os.environ, "PYTHONHASHSEED": hash_seed})
         outs.append(out.read_bytes())
     assert outs[0] == outs[1] == outs[2]
 
@@ -169,8 +197,7 @@ def test_the_ranges_do_not_depend_on_the_calibrators_tensor_order(tmp_path, pose
             return calibrator
         monkeypatch.setattr(calibrate, "create_calibrator", reordered)
         reader = ArrayReader(calib, np.zeros(64, np.int64))
-        # a small sample, so a different draw would move the ranges
-        found = mse_ranges(fp32, reader, tmp_path, tmp_path / "c.json", list(OP_TYPES_TO_QUANTIZE), samples=2048)
+        found = mse_ranges(fp32, reader, tmp_path, tmp_path / "c.json", list(OP_TYPES_TO_QUANTIZE))
         monkeypatch.undo()
         return found
 
