@@ -60,13 +60,13 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     # the Dec 16 one, 42.7% on the test split, or an untrained one would fail).
     assert b["pytorch"]["mean_accuracy"] >= 54.0, b["pytorch"]["mean_accuracy"]
     # and its int8 file (MSE activation ranges, sequential GPTQ rounding, float boundaries)
-    # drifts 1.19 mm on these crops on an AVX2 host; with MinMax ranges 1.33, GPTQ against
+    # drifts 1.15 mm on these crops on an AVX2 host; with sampled MSE ranges 1.19, MinMax 1.33, GPTQ against
     # fp32's inputs 1.53, the same weights with the
     # image and the float ops' inputs requantized 2.10, nearest rounding 2.95 (the Dec 17 file's
     # int8 weights saturated there: 9.8 mm; the goal is 1 mm). With portable weights the drift
     # moved by under 0.1 mm between the x86-64 hosts so far, so this bound fails a file that has
     # lost any of those gains.
-    assert int8["drift"]["all"]["add_mm_mean"] < 1.30, int8["drift"]["all"]
+    assert int8["drift"]["all"]["add_mm_mean"] < 1.25, int8["drift"]["all"]
 
 
 @pytest.mark.slow
