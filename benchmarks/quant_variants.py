@@ -2,7 +2,7 @@
 
     python -m benchmarks.quant_variants --fp32 OUT/model.onnx [--out DIR] [--threads 2]
         [--runs 200] [--rounds 10] [--calib DIR] [--only NAME,...] [--no-session]
-        [--extra NAME=M.int8.onnx,...] [--data BOP_ROOT]
+        [--extra NAME=M.int8.onnx,...] [--data BOP_ROOT] [--calib-method mse|minmax]
 
 Each variant re-quantizes the fp32 model with ORT's `quantize_static` (the same QDQ recipe as
 export/quantize.py, with one option changed) or runs the shipped int8 model with other session
@@ -13,7 +13,9 @@ over the crops: with random weights this is the only accuracy proxy there is; re
 trained checkpoint with ADD(-S)); what is left of QDQ in ORT's optimized graph and the
 profiler's int8 / Q-DQ / float kernel-time split. These are experiments for the export owner:
 nothing here changes export/quantize.py. `--extra` measures other int8 files of the same model
-beside them (e.g. one exported with `poselectr export --sparsemax sort`).
+beside them (e.g. one exported with `poselectr export --sparsemax sort`). `--calib-method` is the
+activation ranges every variant starts from: the method the model's shipped file was exported
+with (mse, the export default; the shipped LM-O file is minmax), so "shipped" rebuilds it.
 """
 
 from __future__ import annotations
@@ -68,11 +70,11 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
     return out
 
 
-def variants(fp32: Path) -> dict[str, dict]:
+def variants(fp32: Path, method: str = "mse") -> dict[str, dict]:
     """name -> {"doc": what changed, "kwargs": quantize_variant options} (None: the shipped one).
 
     Every variant starts from export/quantize.py's own defaults (its float nodes:
-    `default_float_nodes`) and changes one thing, or, for "combined", the ones that helped.
+    `default_float_nodes`) with the activation ranges of `method`, and changes one thing.
     """
     from onnxruntime.quantization import QuantType
 
@@ -83,9 +85,12 @@ def variants(fp32: Path) -> dict[str, dict]:
     ops = list(OP_TYPES_TO_QUANTIZE)  # the shipped op types: Conv/MatMul/Gemm and Relu
     per_tensor_legendre = {w: [{"quant_type": QuantType.QInt8, "symmetric": True}]
                            for w in g["legendre_weights"]}
-    return {
-        "shipped": {"doc": "export/quantize.py as it is (float: " + (", ".join(shipped_float) or "none")
-                           + ")", "kwargs": None},
+    other_ranges_doc = ("each activation's whole calibration range (--calib-method minmax; the edge "
+                        "export of Dec 21, evening)" if method == "mse" else
+                        "MSE activation ranges (--calib-method mse, the export default)")
+    table = {
+        "shipped": {"doc": f"export/quantize.py as it is, {method} ranges (float: "
+                           + (", ".join(shipped_float) or "none") + ")", "kwargs": None},
         "no-relu": {"doc": "Conv/MatMul/Gemm only (the default before Relu was added): each Relu "
                            "runs between a DQ and a Q instead of folding into its conv's scale",
                     "kwargs": {"op_types": list(QUANTIZED_OPS)}},
@@ -115,8 +120,7 @@ def variants(fp32: Path) -> dict[str, dict]:
         "gptq-rounding": {"doc": "each conv rounded by GPTQ against fp32's inputs, no bias "
                                  "correction (--int8-rounding gptq; the export of Dec 21, "
                                  "afternoon)", "kwargs": {"rounding": "gptq"}},
-        "minmax-ranges": {"doc": "each activation's whole calibration range (--calib-method minmax; "
-                                 "the export of Dec 21, evening)", "kwargs": {"method": "minmax"}},
+        "other-ranges": {"doc": other_ranges_doc, "kwargs": {"method": "minmax" if method == "mse" else "mse"}},
         "nearest-rounding": {"doc": "each weight rounded to its nearest grid point (--int8-rounding "
                                     "nearest)", "kwargs": {"rounding": "nearest"}},
         "fused-adds": {"doc": "residual adds left to ONNX Runtime's QLinearAdd (--int8-adds fused)",
@@ -130,6 +134,10 @@ def variants(fp32: Path) -> dict[str, dict]:
         "more-ops": {"doc": "Add/MaxPool/Concat/shape ops quantized too (fewer float islands, "
                             "more QDQ fusion)", "kwargs": {"op_types": ops + MORE_OPS}},
     }
+    for v in table.values():
+        if v["kwargs"] is not None:
+            v["kwargs"] = {"method": method, **v["kwargs"]}
+    return table
 
 
 SESSION_VARIANTS = {
@@ -209,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
                    "its --calib-split (what `poselectr export` does with a dataset)")
     p.add_argument("--calib-split", default="train")
     p.add_argument("--calib-count", type=int, default=256)
+    p.add_argument("--calib-method", default="mse", choices=("mse", "minmax"),
+                   help="the activation ranges every variant starts from: the shipped file's "
+                        "(mse: the export default; minmax: the shipped LM-O file)")
     p.add_argument("--only", help="comma-separated quantization variant names")
     p.add_argument("--extra", default="", help="NAME=PATH,...: int8 files of the same model "
                    "measured beside the variants (as they are, not re-quantized)")
@@ -248,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from export.quantize import quantize_int8
 
-    table = variants(a.fp32)
+    table = variants(a.fp32, a.calib_method)
     if a.only:
         keep = set(a.only.split(",")) | {"shipped"}
         table = {k: v for k, v in table.items() if k in keep}
@@ -268,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
                 if a.int8:
                     path = a.int8
                 else:
-                    quantize_int8(a.fp32, path, images, idx)
+                    quantize_int8(a.fp32, path, images, idx, a.calib_method)
             else:
                 quantize_variant(a.fp32, path, images, idx, **v["kwargs"])
         except Exception as e:  # noqa: BLE001 - a variant ORT refuses is a result too

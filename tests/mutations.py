@@ -558,6 +558,14 @@ MUTANTS: list[Mutant] = [
         "accuracy_aware fits the same activation ranges again on every trial",
     ),
     Mutant(
+        "quant-variants-ignore-the-base-ranges",
+        "benchmarks/quant_variants.py",
+        '            v["kwargs"] = {"method": method, **v["kwargs"]}',
+        '            v["kwargs"] = {"method": "mse", **v["kwargs"]}',
+        ["tests/benchmarks/test_quant_variants.py"],
+        "every variant of the LM-O file is built with MSE ranges, so none changes one thing from it",
+    ),
+    Mutant(
         "mse-histogram-counts-ignored",
         "export/mse_ranges.py",
         "        ranges[name] = mse_range(points, bounds[name], weights=counts)",
