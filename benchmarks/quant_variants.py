@@ -70,6 +70,16 @@ def quantize_variant(fp32: Path, out: Path, images, obj_index, *,
     return out
 
 
+def export_report_method(int8: Path) -> str | None:
+    """The activation-range method in the export report beside an int8 file (`X.int8.onnx` ->
+    `X.export.json`, as `poselectr export` writes it), or None where there is none."""
+    report = Path(int8).with_name(Path(int8).name.removesuffix(".int8.onnx") + ".export.json")
+    try:
+        return json.loads(report.read_text())["int8"]["method"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def variants(fp32: Path, method: str = "mse") -> dict[str, dict]:
     """name -> {"doc": what changed, "kwargs": quantize_variant options} (None: the shipped one).
 
@@ -259,6 +269,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from export.quantize import quantize_int8
 
+    shipped_method = export_report_method(a.int8) if a.int8 else None
+    if shipped_method not in (None, a.calib_method):
+        p.error(f"{a.int8} was exported with --calib-method {shipped_method} (its export report says "
+                f"so): pass --calib-method {shipped_method}, or every variant differs from it twice")
     table = variants(a.fp32, a.calib_method)
     if a.only:
         keep = set(a.only.split(",")) | {"shipped"}

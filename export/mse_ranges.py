@@ -9,8 +9,9 @@ crops, searched over fractions of the MinMax range, and hands the ranges to ONNX
 quantizer as its calibration cache.
 At 8 bits the optimum clips little (a heavy-tailed tensor keeps ~0.9 of its maximum, and a few
 far outliers are kept whole: clipping them costs more than the coarser step), but it clips
-every tensor with both signs: on the trained edge model those 42 of 66 activation steps shrank
-(0.62-1.00x; the non-negative ReLU6 / ReLU outputs, at [0, 6] and [0, 1], kept theirs) and
+nearly every tensor with both signs: on the trained edge model 41 of 66 activation steps shrank
+(0.61-0.92x, median 0.77x; the 24 non-negative ReLU6 / ReLU outputs, at [0, 6] and [0, 1], and
+one signed tensor kept theirs) and
 the int8 file's mean ADD drift from PyTorch fell from 1.38 to 1.17 mm on 1,500 validation crops
 (docs/RESULTS.md).
 The error is measured on every value of every calibration crop, through a fine histogram of each
@@ -22,9 +23,12 @@ bin is 1/128 of the coarsest step, so the histogram's error is the exact error t
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
+
+from runtime.errors import PoselectrError
 
 # fractions of the MinMax bound tried for each side: fine near 1, where most optima lie
 SHRINK = np.unique(np.concatenate([np.linspace(0.05, 0.5, 10), np.linspace(0.5, 1.0, 51)]))
@@ -80,21 +84,45 @@ def mse_range(values: np.ndarray, bounds: tuple[float, float] | None = None,
     return lo, hi
 
 
+def _non_finite(name: str) -> str:
+    return (f"the fp32 model computes NaN or inf in {name!r} on the calibration crops, so no int8 "
+            "range fits it: check the checkpoint (does `poselectr eval` give finite poses?) and "
+            "that the calibration crops are preprocessed as the runtime does")
+
+
+def ranges_key(model: Path, feeds: list[np.ndarray | None], op_types: list[str]) -> str:
+    """sha256 hex digest of what the MSE ranges depend on: the float model's bytes, the
+    calibration feeds' bytes (crops, object indices, geometry), the op types and the search
+    (`BINS`, `SHRINK`), so a ranges cache is only reused for the same inputs."""
+    h = hashlib.sha256(b"poselectr-mse-ranges-v1")
+    h.update(Path(model).read_bytes())
+    for array in feeds:
+        h.update(b"-" if array is None else np.ascontiguousarray(array).tobytes() + str(array.shape).encode())
+    h.update(",".join(sorted(op_types)).encode())
+    h.update(str(BINS).encode() + SHRINK.tobytes())
+    return h.hexdigest()
+
+
 class Histogram:
     """A tensor's values over [lo, hi] as `bins` equal bins, each its count and its values' sum.
 
-    Values outside [lo, hi] (the calibrator's bounds, from another session: equal up to float
-    rounding) go to the end bins.
+    Finite values outside [lo, hi] (the calibrator's bounds, from another session: equal up to
+    float rounding) go to the end bins; NaN or inf is refused, since it would poison every
+    candidate's error (and with it the range picked).
     """
 
-    def __init__(self, lo: float, hi: float, bins: int = BINS):
-        self.lo, self.hi, self.bins = float(lo), float(hi), bins
+    def __init__(self, lo: float, hi: float, bins: int = BINS, name: str = "tensor"):
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            raise PoselectrError(_non_finite(name))
+        self.lo, self.hi, self.bins, self.name = float(lo), float(hi), bins, name
         self.counts = np.zeros(bins)
         self.sums = np.zeros(bins)
 
     def add(self, values: np.ndarray) -> None:
         """Adds (...) float values."""
         flat = np.asarray(values, dtype=np.float64).ravel()
+        if not np.isfinite(flat).all():
+            raise PoselectrError(_non_finite(self.name))
         if self.hi <= self.lo:  # one value everywhere: one bin
             index = np.zeros(flat.size, np.int64)
         else:
@@ -146,7 +174,7 @@ def mse_ranges(model: Path, reader, tmp: Path, cache: Path, op_types: list[str],
     reader.rewind()
     names = sorted(bounds)
     session = probe_session(onnx.load(str(model)), names)
-    histograms = {n: Histogram(*bounds[n], bins) for n in names}
+    histograms = {n: Histogram(*bounds[n], bins, name=n) for n in names}
     for feed in iter(reader.get_next, None):
         for name, value in zip(names, session.run(names, feed)):
             histograms[name].add(value)

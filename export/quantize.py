@@ -43,15 +43,14 @@ layer's target is fp32's output, so it absorbs part of the rounding upstream, an
 the mean error left. Edge model: 1.6 -> 1.4 mm on the test split.
 The activations' ranges (`method=`) are "mse" by default (export/mse_ranges.py): each tensor's
 range clipped where its own quantize-dequantize error on every value of the calibration crops
-is least, not the whole range those crops reach (MinMax); 42 of the edge model's 66 activation
-steps shrank, to 0.62-1.00x. Edge model: 1.38 -> 1.17 mm on validation crops (docs/RESULTS.md).
+is least, not the whole range those crops reach (MinMax); 41 of the edge model's 66 activation
+steps shrank, to 0.61-0.92x. Edge model: 1.38 -> 1.17 mm on validation crops (docs/RESULTS.md).
 """
 
 from __future__ import annotations
 
 import logging
 import re
-import shutil
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -61,10 +60,10 @@ import numpy as np
 import onnx
 
 from export.gptq import round_conv_weights
-from export.mse_ranges import mse_ranges
+from export.mse_ranges import mse_ranges, ranges_key
 from runtime.errors import PoselectrError
 from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, ModelMetadata
-from runtime.model_file import read_metadata, set_metadata, write_model
+from runtime.model_file import atomic_write_bytes, read_metadata, set_metadata, write_model
 
 METHODS = ("minmax", "percentile", "entropy", "mse")
 WEIGHT_SCHEMES = ("portable", "s8")
@@ -158,6 +157,24 @@ def default_float_nodes(model_path: str | Path) -> list[str]:
             if any(s in n for s in DEFAULT_FLOAT_SCOPES) or DISTILL_CONV.match(n)]
 
 
+def _mse_ranges_cached(fp32_path: Path, pre: Path, images: np.ndarray, obj_index: np.ndarray,
+                       geometry: np.ndarray | None, tmp: Path, op_types: list[str],
+                       ranges_cache: Path | None) -> Path:
+    """The calibration cache of `mse_ranges` for `pre`: `ranges_cache` where its key matches
+    these inputs, else fitted in `tmp` (and copied to `ranges_cache`, key after ranges: a crash
+    between the two leaves a key that no longer matches, so the next call fits again)."""
+    key = None if ranges_cache is None else ranges_key(Path(fp32_path), [images, obj_index, geometry], op_types)
+    key_file = None if ranges_cache is None else Path(f"{ranges_cache}.key")
+    if key is not None and Path(ranges_cache).exists() and key_file.exists() and key_file.read_text() == key:
+        return Path(ranges_cache)
+    cache = tmp / "ranges.json"
+    mse_ranges(pre, ArrayReader(images, obj_index, geometry=geometry), tmp, cache, op_types)
+    if ranges_cache is not None:
+        atomic_write_bytes(Path(ranges_cache), lambda f: f.write(cache.read_bytes()))
+        atomic_write_bytes(key_file, lambda f: f.write(key.encode()))
+    return cache
+
+
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarray,
                   obj_index: np.ndarray, method: str = "mse",
                   exclude: Sequence[str] | None = None, percentile: float = 99.999, *,
@@ -205,9 +222,10 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
             the image input, and the Gemm/MatMul outputs that only float ops read (the edge
             model's drift 2.1 -> 1.6 mm at the same speed); False keeps the quantizer's graph.
         ranges_cache: with `method="mse"`, a file for the activation ranges: read where it
-            exists, written where it does not. The ranges depend on the fp32 model, the
-            calibration crops and `op_types` only (not on `exclude`), so an export that
-            re-quantizes one model with other float nodes (accuracy_aware) fits them once.
+            holds the ranges of this fp32 model, these calibration crops and `op_types` (a
+            sha256 of them in `ranges_cache`.key), fitted and written atomically otherwise.
+            They do not depend on `exclude`, so an export that re-quantizes one model with
+            other float nodes (accuracy_aware) fits them once.
         progress: called with (layer, layers, name) as `rounding="sequential"` fits each layer.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -259,14 +277,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: np.ndarra
         if method == "entropy":
             cache = Path(tmp) / "ranges.json"
             _entropy_ranges(pre, Path(tmp), images, obj_index, cache, geometry=geometry)
-        elif method == "mse" and ranges_cache is not None and Path(ranges_cache).exists():
-            cache = Path(ranges_cache)
         elif method == "mse":
-            cache = Path(tmp) / "ranges.json"
-            mse_ranges(pre, ArrayReader(images, obj_index, geometry=geometry), Path(tmp), cache,
-                       list(op_types or OP_TYPES_TO_QUANTIZE))
-            if ranges_cache is not None:
-                shutil.copyfile(cache, ranges_cache)
+            cache = _mse_ranges_cached(fp32_path, pre, images, obj_index, geometry, Path(tmp),
+                                       list(op_types or OP_TYPES_TO_QUANTIZE), ranges_cache)
         with _ClippedBiasWarningsDropped(weights == "portable"):
             quantize_static(str(pre), str(q), ArrayReader(images, obj_index, geometry=geometry),
                             quant_format=QuantFormat.QDQ,

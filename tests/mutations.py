@@ -552,8 +552,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "mse-ranges-cache-never-read",
         "export/quantize.py",
-        '        elif method == "mse" and ranges_cache is not None and Path(ranges_cache).exists():',
-        '        elif method == "mse" and ranges_cache is not None and False:',
+        "    if key is not None and Path(ranges_cache).exists() and key_file.exists() and key_file.read_text() == key:",
+        "    if False:",
         ["tests/export/test_accuracy_aware.py::test_the_activation_ranges_are_fitted_once_for_every_trial"],
         "accuracy_aware fits the same activation ranges again on every trial",
     ),
@@ -564,6 +564,22 @@ MUTANTS: list[Mutant] = [
         '            v["kwargs"] = {"method": "mse", **v["kwargs"]}',
         ["tests/benchmarks/test_quant_variants.py"],
         "every variant of the LM-O file is built with MSE ranges, so none changes one thing from it",
+    ),
+    Mutant(
+        "mse-ranges-cache-ignores-its-key",
+        "export/quantize.py",
+        "    if key is not None and Path(ranges_cache).exists() and key_file.exists() and key_file.read_text() == key:",
+        "    if key is not None and Path(ranges_cache).exists():",
+        ["tests/export/test_accuracy_aware.py::test_a_ranges_cache_of_other_crops_is_fitted_again"],
+        "a ranges cache written for other calibration crops (or another model) is reused as it is",
+    ),
+    Mutant(
+        "mse-histogram-takes-nan",
+        "export/mse_ranges.py",
+        "        if not np.isfinite(flat).all():\n            raise PoselectrError(_non_finite(self.name))\n",
+        "",
+        ["tests/export/test_mse_ranges.py"],
+        "a NaN in a calibration tensor lands in bin 0 and every range's error reads NaN: 5% kept",
     ),
     Mutant(
         "mse-histogram-counts-ignored",

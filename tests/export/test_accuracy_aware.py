@@ -133,3 +133,23 @@ def test_the_activation_ranges_are_fitted_once_for_every_trial(tmp_path, monkeyp
     quantize_int8(fp32, tmp_path / "c.onnx", imgs, idx, "mse", exclude, rounding="nearest")
     assert cache.exists() and len(fits) == 3
     assert (tmp_path / "b.onnx").read_bytes() == (tmp_path / "c.onnx").read_bytes()
+
+
+def test_a_ranges_cache_of_other_crops_is_fitted_again(tmp_path, monkeypatch):
+    """A cache file is only reused for the model, crops and op types it was fitted on."""
+    import export.quantize as quantize
+    from export.quantize import default_float_nodes, quantize_int8
+
+    fp32, imgs = _tiny_export(tmp_path, seed=4)
+    idx = np.zeros(8, np.int64)
+    fits = []
+    fit = quantize.mse_ranges
+    monkeypatch.setattr(quantize, "mse_ranges", lambda *a, **k: fits.append(1) or fit(*a, **k))
+    exclude = list(default_float_nodes(fp32))
+    cache = tmp_path / "ranges.json"
+    quantize_int8(fp32, tmp_path / "a.onnx", imgs, idx, "mse", exclude, rounding="nearest", ranges_cache=cache)
+    other = imgs[::-1] * 0.5  # other calibration crops, the same cache path
+    quantize_int8(fp32, tmp_path / "b.onnx", other, idx, "mse", exclude, rounding="nearest", ranges_cache=cache)
+    quantize_int8(fp32, tmp_path / "c.onnx", other, idx, "mse", exclude, rounding="nearest")
+    assert len(fits) == 3
+    assert (tmp_path / "b.onnx").read_bytes() == (tmp_path / "c.onnx").read_bytes()

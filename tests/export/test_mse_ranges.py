@@ -97,6 +97,20 @@ def test_a_tensor_of_one_value_has_one_bin():
     assert mse_range(points, (0.0, 0.0), weights=counts) == (0.0, 0.0)
 
 
+def test_a_tensor_with_nan_or_inf_is_a_clear_error():
+    """One NaN would put every candidate range's error at NaN, and the first (5% of the range)
+    would be kept: the calibration stops and names the tensor instead."""
+    from runtime.errors import PoselectrError
+
+    hist = Histogram(0.0, 4.0, name="/conv1/Conv_output_0")
+    for bad in (np.nan, np.inf):
+        with pytest.raises(PoselectrError, match="NaN or inf in '/conv1/Conv_output_0'"):
+            hist.add(np.array([0.0, 1.0, bad], np.float32))
+    assert hist.counts.sum() == 0
+    with pytest.raises(PoselectrError, match="NaN or inf"):
+        Histogram(float("nan"), 4.0)
+
+
 def _conv_model(write, path, rng):
     """image (N,3,16,16) -> 3x3 conv (16) -> Relu -> 3x3 conv (12) -> mean -> (N,12)."""
     w1 = rng.normal(size=(16, 3, 3, 3)) * 0.3

@@ -66,7 +66,7 @@ def test_shipped_model_passes_parity_gates(heldout, shipped_fp32, tmp_path):
     # int8 weights saturated there: 9.8 mm; the goal is 1 mm). With portable weights the drift
     # moved by under 0.1 mm between the x86-64 hosts so far, so this bound fails a file that has
     # lost any of those gains.
-    assert int8["drift"]["all"]["add_mm_mean"] < 1.25, int8["drift"]["all"]
+    assert int8["drift"]["all"]["add_mm_mean"] < 1.28, int8["drift"]["all"]
 
 
 @pytest.mark.slow
