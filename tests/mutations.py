@@ -453,7 +453,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "int8-adds-left-to-qlinearadd",
-        "export/quantize.py",
+        "export/float_ops.py",
         "        if node.op_type == \"Add\" and len(node.input) == 2",
         "        if node.op_type == \"NoSuchOp\" and len(node.input) == 2",
         ["tests/export/test_int8_adds.py"],
@@ -501,7 +501,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "int8-boundaries-through-reshapes-ignored",
-        "export/quantize.py",
+        "export/float_ops.py",
         "            if r.op_type in _DATA_MOVEMENT and r.input[0] == tensor",
         "            if False and r.input[0] == tensor",
         ["tests/export/test_int8_boundaries.py"],
@@ -509,7 +509,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "int8-boundaries-direct-readers-ignored",
-        "export/quantize.py",
+        "export/float_ops.py",
         "            elif (r.op_type == \"QuantizeLinear\" or r.op_type in QUANTIZED_OPS",
         "            elif (r.op_type == \"QuantizeLinear\" or False",
         ["tests/export/test_int8_boundaries.py"],
@@ -517,7 +517,7 @@ MUTANTS: list[Mutant] = [
     ),
     Mutant(
         "int8-boundaries-any-requantized-reader",
-        "export/quantize.py",
+        "export/float_ops.py",
         "                  or (r.op_type in _FUSABLE and requantized(r))):",
         "                  or requantized(r)):",
         ["tests/export/test_int8_boundaries.py"],
@@ -526,10 +526,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "mse-ranges-not-used",
         "export/quantize.py",
-        '''            cache = Path(tmp) / "ranges.json"
-            mse_ranges(''',
-        '''            cache = None
-            mse_ranges(''',
+        "            cache = _mse_ranges_cached(fp32_path, pre,",
+        "            _ = _mse_ranges_cached(fp32_path, pre,",
         ["tests/export/test_mse_ranges.py"],
         "--calib-method mse computes its ranges but the quantizer keeps MinMax's",
     ),

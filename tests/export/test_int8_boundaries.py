@@ -7,7 +7,8 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-from export.quantize import boundaries_in_float, quantize_int8
+from export.float_ops import boundaries_in_float
+from export.quantize import quantize_int8
 from runtime.metadata import INPUT_IMAGE
 
 SIZE = 8

@@ -55,7 +55,7 @@ def test_a_shipped_int8_file_quantizes_only_where_int8_computes(name):
     each cost the edge model drift and bought no integer kernel."""
     import onnx
 
-    from export.quantize import boundaries_in_float
+    from export.float_ops import boundaries_in_float
     from runtime.metadata import INPUT_IMAGE
 
     proto = onnx.load(str(ASSETS / f"{name}.int8.onnx"))
