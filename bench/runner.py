@@ -127,7 +127,7 @@ class Bench:
                     f"checkpoint {a.checkpoint} is {self.meta.input_size}px, "
                     f"{len(self.meta.objects)} objects; give models exported from this checkpoint")
             if not same_depth_correction(meta.objects, self.meta.objects):
-                raise PoselectrError(f"{p} carries another depth correction than the checkpoint "
+                raise PoselectrError(f"{p} carries another depth correction or box refinement than the checkpoint "
                                      f"{a.checkpoint} (`poselectr fit-depth`); give models exported from it")
         return {"checkpoint": Path(a.checkpoint), "fp32": fp32, "int8": int8}
 

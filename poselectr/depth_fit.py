@@ -75,13 +75,17 @@ def apply(records: Sequence, objects: Sequence[ObjectInfo]) -> list:
     return [replace(r, t_est=t) for r, t in zip(records, T)]
 
 
-def cross_fitted(records: Sequence, objects: Sequence[ObjectInfo], **kw) -> list:
+def cross_fitted(records: Sequence, objects: Sequence[ObjectInfo], fit=None, correct=None, **kw) -> list:
     """The records corrected by a fit that never saw their image: fitted on the even image ids
-    for the odd ones and on the odd for the even (a held-out estimate on a validation root)."""
+    for the odd ones and on the odd for the even (a held-out estimate on a validation root).
+    `fit(records, objects, mask, **kw)` and `correct(records, objects)` default to this module's
+    `fit_objects` and `apply` (`poselectr.box_refinement` passes its own)."""
+    fit, correct = fit or fit_objects, correct or apply
     even = np.array([r.im_id % 2 == 0 for r in records])
     out = list(records)
     for fold in (even, ~even):
-        fitted = fit_objects(records, objects, fold, **kw)
-        for i, r in zip(np.flatnonzero(~fold), apply([records[i] for i in np.flatnonzero(~fold)], fitted)):
+        fitted = fit(records, objects, fold, **kw)
+        idx = np.flatnonzero(~fold)
+        for i, r in zip(idx, correct([records[i] for i in idx], fitted)):
             out[i] = r
     return out

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from runtime import metrics
+from runtime.box_fit import refine_batch
 from runtime.errors import PoselectrError
 from runtime.geometry import crop_geometry, decode_pose
 from runtime.metadata import ObjectInfo, depth_coefficients
@@ -39,6 +40,11 @@ class PoseRecord:
     t_est: np.ndarray
     R_gt: np.ndarray
     t_gt: np.ndarray
+    # what the box refinement (`runtime.box_fit`) reads, so it can be fitted after the fact:
+    # K (3, 3) [px], the detection box (x, y, w, h) [px] and the frame's (W, H) [px]
+    K: np.ndarray | None = None
+    det_box: np.ndarray | None = None
+    frame_size: np.ndarray | None = None
 
 
 @dataclass
@@ -186,11 +192,18 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
                         crop_geometry(_np(b["K"]), _np(b["box"])))
         R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation,
                            depth_coefficients(objects, _np(b["obj_id"])))
+        boxed = "det_box" in b
+        if boxed:
+            t, _ = refine_batch(R, t, _np(b["obj_id"]), _np(b["K"]), _np(b["det_box"]), objects,
+                                _np(b["frame_size"]))
         for i in range(len(R)):
             records.append(PoseRecord(
                 obj_id=int(_np(b["obj_id"])[i]), scene_id=int(_np(b["scene_id"])[i]),
                 im_id=int(_np(b["im_id"])[i]), R_est=R[i], t_est=t[i],
                 R_gt=_np(b["R"])[i].astype(np.float64), t_gt=_np(b["t"])[i].astype(np.float64),
+                K=_np(b["K"])[i].astype(np.float64),
+                det_box=_np(b["det_box"])[i].astype(np.float64) if boxed else None,
+                frame_size=_np(b["frame_size"])[i] if boxed else None,
             ))
     return records
 

@@ -3,10 +3,11 @@
 Export writes it, the runtime reads it: input size, normalization, colour order, translation
 and rotation parameterization (files without `rotation` predate it and are egocentric), objects
 (ids, names, diameters [m], symmetry, 3D box [m], outline points [m] for tracking, the fitted
-off-axis depth correction), the model
+off-axis depth correction, the fitted box refinement), the model
 config and the calibration set's hash. One JSON document under the key ``poselectr``.
 
-Model I/O, fixed since schema version 1 (version 2 adds the objects' depth corrections):
+Model I/O, fixed since schema version 1 (version 2 adds the objects' depth corrections, version 3
+their box refinements):
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
             ``obj_index`` (B,) int64, index into `objects` (not the BOP object id)
             ``crop_geometry`` (B, 3) float32, only where `crop_geometry` is true: each crop's
@@ -30,8 +31,9 @@ METADATA_KEY = "poselectr"
 # Version 2 adds `ObjectInfo.depth_correction`. Files without one are still written as version 1,
 # so older runtimes read them; a runtime from before version 2 refuses a corrected file ("upgrade
 # the runtime") instead of silently decoding it without its correction.
-SCHEMA_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+# Version 3 adds `ObjectInfo.box_fit`, written only by files that carry one, for the same reason.
+SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 INPUT_IMAGE = "image"
 INPUT_OBJECT = "obj_index"
 INPUT_GEOMETRY = "crop_geometry"
@@ -57,6 +59,13 @@ def _depth_correction(c: Any) -> tuple[float, ...]:
     return c
 
 
+def _box_fit(c: Any) -> tuple[float, ...]:
+    c = tuple(float(v) for v in c)
+    if len(c) not in (0, 2) or not all(math.isfinite(v) for v in c) or (c and not 0.0 <= c[0] <= 1.0):
+        raise ValueError(f"box_fit must be (weight in [0, 1], log_bias) or empty, got {c}")
+    return c
+
+
 def depth_coefficients(objects: Sequence[ObjectInfo], obj_ids: Sequence[int]) -> np.ndarray:
     """(B, 2) `runtime.geometry.correct_depth` coefficients of the objects `obj_ids` (B,) name;
     zeros for objects without a correction."""
@@ -65,8 +74,12 @@ def depth_coefficients(objects: Sequence[ObjectInfo], obj_ids: Sequence[int]) ->
 
 
 def same_depth_correction(a: Sequence[ObjectInfo], b: Sequence[ObjectInfo]) -> bool:
-    """Whether two object lists (of a checkpoint, of model files) decode depth alike."""
-    return [o.depth_correction for o in a] == [o.depth_correction for o in b]
+    """Whether two object lists (of a checkpoint, of model files) decode translations alike: the
+    same depth corrections, box refinements and, where those are on, outlines."""
+    def decoding(objects: Sequence[ObjectInfo]) -> list:
+        return [(o.depth_correction, o.box_fit, o.outline if o.box_fit else ()) for o in objects]
+
+    return decoding(a) == decoding(b)
 
 
 @dataclass(frozen=True)
@@ -81,6 +94,10 @@ class ObjectInfo:
 
     `depth_correction`: (c0, c1) of `runtime.geometry.correct_depth`, fitted on validation scenes
     by `poselectr fit-depth`; every decoder of the model's outputs applies it. Empty: none.
+
+    `box_fit`: (weight, log_bias) of `runtime.box_fit.refine_batch`, fitted on validation
+    scenes by `poselectr fit-depth` (needs `outline`); decoders apply it to boxes from outside
+    (a detector, a boxes file), not to boxes the tracker made. Empty: none.
     """
 
     obj_id: int
@@ -91,6 +108,7 @@ class ObjectInfo:
     bbox_size: tuple[float, float, float]
     outline: tuple[tuple[float, float, float], ...] = ()
     depth_correction: tuple[float, ...] = ()
+    box_fit: tuple[float, ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ObjectInfo:
@@ -101,7 +119,8 @@ class ObjectInfo:
                    bbox_min=tuple(float(v) for v in d["bbox_min"]),
                    bbox_size=tuple(float(v) for v in d["bbox_size"]),
                    outline=tuple(_point(p) for p in d.get("outline", ())),
-                   depth_correction=_depth_correction(d.get("depth_correction", ())))
+                   depth_correction=_depth_correction(d.get("depth_correction", ())),
+                   box_fit=_box_fit(d.get("box_fit", ())))
 
     def corners(self) -> list[tuple[float, float, float]]:
         """The 8 corners [m] of the model's axis-aligned 3D box."""
@@ -148,9 +167,11 @@ class ModelMetadata:
         if not d["crop_geometry"]:
             del d["crop_geometry"]  # files of two-input models stay readable by runtimes before it
         for o in d["objects"]:
-            if not o["depth_correction"]:
-                del o["depth_correction"]  # uncorrected models' files stay byte-identical
-        d["schema_version"] = 2 if any(o.depth_correction for o in self.objects) else 1
+            for key in ("depth_correction", "box_fit"):
+                if not o[key]:
+                    del o[key]  # files without them stay byte-identical
+        d["schema_version"] = (3 if any(o.box_fit for o in self.objects)
+                               else 2 if any(o.depth_correction for o in self.objects) else 1)
         return json.dumps(d, sort_keys=True)
 
     @staticmethod

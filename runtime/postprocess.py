@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from runtime.box_fit import refine_batch
 from runtime.geometry import decode_pose
 from runtime.metadata import ModelMetadata, depth_coefficients
 
@@ -26,6 +27,9 @@ class Detection(NamedTuple):
     obj_id: int
     box: tuple[float, float, float, float] | None  # (x, y, w, h) [px]; None: the whole frame
     score: float = 1.0  # the detector's confidence; the pose model outputs none
+    # the tracker made the box from the previous pose: no measurement of this frame, so the
+    # decoder does not refine the translation by it (`runtime.box_fit`)
+    tracked: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,6 +80,7 @@ def decode_outputs(
     squares: np.ndarray,
     K: np.ndarray,
     metadata: ModelMetadata,
+    frame_size: tuple[int, int] | None = None,
 ) -> list[Pose]:
     """Turn a batch of network outputs into poses.
 
@@ -84,7 +89,10 @@ def decode_outputs(
         detections: the B detections the crops came from.
         squares: (B, 3) square crop boxes (cx, cy, side) [px].
         K: (3, 3) camera matrix [px] of the (undistorted) frame.
-        metadata: the model's metadata (translation mode, object names, depth corrections).
+        metadata: the model's metadata (translation mode, object names, depth corrections,
+            box refinements).
+        frame_size: (W, H) [px] of the frame, so the box refinement leaves out box sides on
+            its edge; None: no edge check.
 
     Returns:
         B poses in input order; rows that cannot be poses are flagged ``valid=False``.
@@ -107,6 +115,12 @@ def decode_outputs(
         ids = [d.obj_id for d, k in zip(detections, ok) if k]
         R[ok], t[ok] = decode_pose(outputs[ok], K, squares[ok], metadata.translation,
                                    metadata.rotation, depth_coefficients(metadata.objects, ids))
+        boxed = np.array([d.box is not None and not d.tracked for d in detections]) & ok
+        if boxed.any():
+            rows = np.flatnonzero(boxed)
+            t[rows], _ = refine_batch(R[rows], t[rows], [detections[i].obj_id for i in rows], K,
+                                      np.array([detections[i].box for i in rows], np.float64),
+                                      metadata.objects, frame_size)
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):

@@ -224,7 +224,8 @@ class PoseTracker:
                                             restarts=restarts)
             used.append(det.obj_id)
         rest = [i for i, tr in self.tracks.items() if tr.alive and i not in used]
-        return [Detection(i, self.tracks[i].box) for i in used + rest]
+        return ([Detection(i, self.tracks[i].box) for i in used]
+                + [Detection(i, self.tracks[i].box, tracked=True) for i in rest])
 
     def update(self, poses: Iterable[Pose], K: np.ndarray, width: int, height: int,
                image: np.ndarray | None = None) -> list[Track]:

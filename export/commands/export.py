@@ -123,36 +123,6 @@ def runtime_crops(root: Path, split: str, meta, samples: int, seed: int = 0):
             np.stack(geometry).astype(np.float32))
 
 
-def with_outlines(objects: tuple, root: Path) -> tuple:
-    """`objects` with the outlines of the meshes under BOP root `root` filled in where missing.
-
-    Raises:
-        PoselectrError: `root` lacks one of the objects, or holds an object of another size
-            (the diameters differ by more than 1%: not the meshes the model was trained on).
-    """
-    from dataclasses import replace
-
-    from poselectr.data.bop import BopReader
-    from runtime.errors import PoselectrError
-
-    reader = BopReader(root)
-    out = []
-    for o in objects:
-        if o.outline:
-            out.append(o)
-            continue
-        if o.obj_id not in reader.objects:
-            raise PoselectrError(f"--models {root} has no object {o.obj_id} ({o.name}); pass the BOP "
-                                 "root the model was trained on")
-        theirs = reader.objects[o.obj_id].diameter
-        if abs(theirs - o.diameter) > 0.01 * o.diameter:
-            raise PoselectrError(f"--models {root}: object {o.obj_id} is {theirs * 1000:.1f} mm across "
-                                 f"there but {o.diameter * 1000:.1f} mm in the checkpoint; pass the "
-                                 "BOP root the model was trained on")
-        out.append(replace(o, outline=reader.info(o.obj_id).outline))
-    return tuple(out)
-
-
 def check_arguments(args: argparse.Namespace) -> None:
     """Refuse contradictory or out-of-range flags before any export work (and before --out is
     overwritten).
@@ -202,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
 
     from export.onnx_export import export_onnx
     from poselectr.checkpoint import model_from_checkpoint, model_metadata
+    from poselectr.data.outline import with_outlines
     from poselectr.evaluate import objects_from_checkpoint
     from runtime.model_file import atomic_write_bytes, read_metadata, set_metadata, write_model
 

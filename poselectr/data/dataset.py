@@ -249,6 +249,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         rot = encode_rotation(inst.R, inst.t, self.rotation)
         target = np.concatenate([rot.reshape(9), code]).astype(np.float32)
         det = self.det_boxes[i]
+        source = det.bbox if det is not None else getattr(inst, f"bbox_{self.box_key}")
         return {
             "image": torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1))),
             "obj_index": torch.tensor(self._index[inst.obj_id], dtype=torch.int64),
@@ -258,6 +259,10 @@ class PoseCropDataset(torch.utils.data.Dataset):
             "target": torch.from_numpy(target),
             "K": torch.from_numpy(inst.K.astype(np.float32)),
             "box": torch.from_numpy(box.astype(np.float32)),
+            # the box the crop was cut around (before its jitter) and the frame's (W, H) [px]:
+            # what the decoder's box refinement (`runtime.box_fit`) reads
+            "det_box": torch.tensor(np.asarray(source, np.float32).reshape(4)),
+            "frame_size": torch.tensor([img.shape[1], img.shape[0]], dtype=torch.int64),
             "scene_id": torch.tensor(inst.scene_id, dtype=torch.int64),
             "im_id": torch.tensor(inst.im_id, dtype=torch.int64),
             "gt_index": torch.tensor(inst.gt_index, dtype=torch.int64),

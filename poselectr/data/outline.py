@@ -8,8 +8,11 @@ scanned mesh's hull has thousands of vertices; farthest-point sampling keeps a s
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from runtime.errors import PoselectrError
 from runtime.metadata import OUTLINE_POINTS
 
 
@@ -39,3 +42,32 @@ def outline_points(vertices: np.ndarray, n: int = OUTLINE_POINTS) -> np.ndarray:
         chosen.append(int(np.argmax(dist)))
         dist = np.minimum(dist, np.linalg.norm(hull - hull[chosen[-1]], axis=1))
     return hull[chosen]
+
+
+def with_outlines(objects: tuple, root: Path, flag: str = "--models") -> tuple:
+    """`objects` with the outlines of the meshes under BOP root `root` filled in where missing.
+
+    Raises:
+        PoselectrError: `root` lacks one of the objects, or holds an object of another size
+            (the diameters differ by more than 1%: not the meshes the model was trained on).
+    """
+    from dataclasses import replace
+
+    from poselectr.data.bop import BopReader
+
+    reader = BopReader(root)
+    out = []
+    for o in objects:
+        if o.outline:
+            out.append(o)
+            continue
+        if o.obj_id not in reader.objects:
+            raise PoselectrError(f"{flag} {root} has no object {o.obj_id} ({o.name}); pass the BOP "
+                                 "root the model was trained on")
+        theirs = reader.objects[o.obj_id].diameter
+        if abs(theirs - o.diameter) > 0.01 * o.diameter:
+            raise PoselectrError(f"{flag} {root}: object {o.obj_id} is {theirs * 1000:.1f} mm across "
+                                 f"there but {o.diameter * 1000:.1f} mm in the checkpoint; pass the "
+                                 "BOP root the model was trained on")
+        out.append(replace(o, outline=reader.info(o.obj_id).outline))
+    return tuple(out)

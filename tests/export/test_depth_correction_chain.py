@@ -20,12 +20,17 @@ LOOSE = ["--max-log-error", "5", "--min-crops", "2"]
 
 @pytest.fixture(scope="module")
 def checkpoints(small_bop, tmp_path_factory):
+    # an untrained model's poses are too far off for any box side to agree with them: every side
+    # is used here, in every decoder of this module, so the box refinement is fitted and carried
+    patch = pytest.MonkeyPatch()
+    patch.setattr("runtime.box_fit.AGREEMENT", 1e6)
     root = tmp_path_factory.mktemp("depthfit")
     assert main([*TRAIN, "--data", str(small_bop), "--out", str(root / "run")]) == 0
     raw, fitted = root / "run" / "best.pt", root / "fitted.pt"
     assert main(["fit-depth", "--checkpoint", str(raw), "--data", str(small_bop), "--split", "train",
                  "--out", str(fitted), *LOOSE]) == 0
-    return raw, fitted
+    yield raw, fitted
+    patch.undo()
 
 
 def _eval(flag, path, data, out):
@@ -40,7 +45,9 @@ def test_the_fitted_checkpoint_carries_the_correction_and_eval_applies_it(checkp
     raw, fitted = checkpoints
     objects = objects_from_checkpoint(load_checkpoint(fitted))
     assert all(len(o.depth_correction) == 2 for o in objects)
-    assert all(o.depth_correction == () for o in objects_from_checkpoint(load_checkpoint(raw)))
+    # the box refinement too, with the outlines of the root's meshes it needs
+    assert all(len(o.box_fit) == 2 and o.box_fit[0] == 0.25 and o.outline for o in objects)
+    assert all(o.depth_correction == () and o.box_fit == () for o in objects_from_checkpoint(load_checkpoint(raw)))
     a = _eval("--checkpoint", raw, small_bop, tmp_path / "raw")
     b = _eval("--checkpoint", fitted, small_bop, tmp_path / "fit")
     # the same rotations, other depths
@@ -72,8 +79,10 @@ def test_the_exported_files_decode_with_the_correction_and_parity_refuses_a_stal
     from poselectr.evaluate import objects_from_checkpoint
 
     want = [o.depth_correction for o in objects_from_checkpoint(load_checkpoint(fitted))]
+    boxes = [(o.box_fit, o.outline) for o in objects_from_checkpoint(load_checkpoint(fitted))]
     for f in (onnx, onnx.with_name("fitted.int8.onnx")):
         assert [o.depth_correction for o in PoseSession(f).metadata.objects] == want
+        assert [(o.box_fit, o.outline) for o in PoseSession(f).metadata.objects] == boxes
     pt = _eval("--checkpoint", fitted, small_bop, tmp_path / "pt")
     deployed = _eval("--model", onnx, small_bop, tmp_path / "onnx")
     assert deployed["mean"]["trans_err_mm_median"] == pytest.approx(pt["mean"]["trans_err_mm_median"], abs=1e-3)
@@ -106,6 +115,7 @@ def test_the_exported_files_decode_with_the_correction_and_parity_refuses_a_stal
     assert main(["fit-depth", "--checkpoint", str(raw), "--data", str(small_bop), "--out", str(tmp_path / "f.pt"),
                  "--update-model", str(old), *LOOSE]) == 0
     assert [o.depth_correction for o in PoseSession(old).metadata.objects] == want
+    assert [(o.box_fit, o.outline) for o in PoseSession(old).metadata.objects] == boxes
     assert onnx_graph(old) == graph
     assert main(parity) == 0
     # a file of another model is refused before anything is fitted

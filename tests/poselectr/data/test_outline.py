@@ -1,11 +1,15 @@
 """Outline points: their projected box is the silhouette's box, at any pose, from 64 points."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from poselectr.data.outline import outline_points
+from poselectr.data.bop import BopReader
+from poselectr.data.outline import outline_points, with_outlines
 from poselectr.symmetry import axis_angle_matrix
 from poselectr.synth.objects import builtin_object
+from runtime.errors import PoselectrError
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 
@@ -37,3 +41,21 @@ def test_small_and_flat_meshes_keep_their_points():
     np.testing.assert_array_equal(np.sort(outline_points(tetra), axis=0), np.sort(tetra, axis=0))
     square = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.05, 0.05, 0]], dtype=float)
     assert len(outline_points(square)) == 5  # no 3D hull: all of them
+
+
+def test_outlines_are_filled_from_the_bop_root_and_checked_against_it(small_bop):
+    reader = BopReader(small_bop)
+    fresh = tuple(reader.info(i) for i in reader.obj_ids)  # what training now writes
+    assert all(0 < len(o.outline) <= 64 for o in fresh)
+    for o in fresh:  # the outline lies in the object's 3D box
+        p = np.asarray(o.outline)
+        assert np.all(p >= np.asarray(o.bbox_min) - 1e-6)
+        assert np.all(p <= np.asarray(o.bbox_min) + np.asarray(o.bbox_size) + 1e-6)
+    old = tuple(replace(o, outline=()) for o in fresh)  # a checkpoint from before
+    assert with_outlines(old, small_bop) == fresh
+    kept = (replace(fresh[0], outline=((0.0, 0.0, 0.0),)),) + old[1:]
+    assert with_outlines(kept, small_bop)[0].outline == ((0.0, 0.0, 0.0),)  # its own are kept
+    with pytest.raises(PoselectrError, match="has no object 99"):
+        with_outlines((replace(old[0], obj_id=99),), small_bop)
+    with pytest.raises(PoselectrError, match="the BOP root the model was trained on"):
+        with_outlines((replace(old[0], diameter=old[0].diameter * 1.2),), small_bop)
