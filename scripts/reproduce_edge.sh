@@ -37,7 +37,10 @@
 # Then no training: `poselectr fit-depth` fits each object's off-axis depth bias (log z error =
 # c0 + c1 |r|^2 in the estimated ray) on the separate validation root data/synth_val (2,200
 # images of their own scenes, never the test split) into the checkpoint, whose exports carry it
-# (docs/RESULTS.md, "An off-axis depth correction fitted on validation scenes").
+# (docs/RESULTS.md, "An off-axis depth correction fitted on validation scenes"), and since Dec 21
+# evening the box refinement (`runtime/box_fit.py`: a quarter of the translation from fitting
+# the object's projected outline to the detection box's sides, its per-object scale bias fitted
+# on the same root; docs/RESULTS.md, "The box refinement").
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
 # with or without VNNI and on ARM; each activation's range clipped to its least rounding error
 # (MSE) on 256 calibration crops of the training split; the convolutions' weights
