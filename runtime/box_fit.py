@@ -93,30 +93,33 @@ def fit_translation(R: np.ndarray, t: np.ndarray, points: np.ndarray, K: np.ndar
     keep = sides_to_fit(R, t0, points, K, box, frame_size, agreement)
     if not ((keep[0] and keep[1]) or (keep[2] and keep[3])):
         return None
-    edges = box_edges(box)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    sides = np.flatnonzero(keep)
+    across = sides < 2  # left/right sides fix u, top/bottom v
+    # side k: f (a + t)_axis = e_k (a + t)_z with e_k its edge from the principal point, a the
+    # extreme outline point: the matrix depends on the sides only, the right side on a
+    e = np.where(across, box_edges(box)[sides] - cx, box_edges(box)[sides] - cy)
+    M = np.zeros((len(sides), 3))
+    M[across, 0], M[~across, 1], M[:, 2] = fx, fy, -e
+    free = None
+    if len(sides) == 2:  # one pair fixes its axis and the depth; the other stays estimated
+        free = 1 if keep[0] else 0
+        M = np.vstack([M, np.eye(3)[free]])
     A = points @ R.T
-    t = t0.copy()
+    t, used = t0.copy(), None
     for _ in range(ITERATIONS):
         X = A + t
-        u = fx * X[:, 0] / X[:, 2]
-        v = fy * X[:, 1] / X[:, 2]
-        extreme = (np.argmin(u), np.argmax(u), np.argmin(v), np.argmax(v))
-        rows, rhs = [], []
-        for k in np.flatnonzero(keep):
-            a, e = A[extreme[k]], edges[k]
-            if k < 2:  # fx (a_x + t_x) = (e - cx) (a_z + t_z)
-                rows.append([fx, 0.0, -(e - cx)])
-                rhs.append((e - cx) * a[2] - fx * a[0])
-            else:
-                rows.append([0.0, fy, -(e - cy)])
-                rhs.append((e - cy) * a[2] - fy * a[1])
-        M, b = np.array(rows) / t[2], np.array(rhs) / t[2]  # rows in pixels, so sides weigh alike
-        if len(rows) == 2:  # one pair fixes its axis and the depth; the other stays estimated
-            free = 1 if keep[0] else 0
-            pin = np.zeros(3)
-            pin[free] = 1.0
-            M, b = np.vstack([M, pin]), np.append(b, t0[free])
+        if np.any(X[:, 2] <= 0):  # part of the object behind the camera: no projection to fit
+            return None
+        u, v = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+        extreme = np.array([u.argmin(), u.argmax(), v.argmin(), v.argmax()])[sides]
+        if used is not None and np.array_equal(extreme, used):
+            break  # the same extreme points give the same equations: converged exactly
+        used = extreme
+        a = A[extreme]
+        b = e * a[:, 2] - np.where(across, fx * a[:, 0], fy * a[:, 1])
+        if free is not None:
+            b = np.append(b, t0[free])
         t = np.linalg.lstsq(M, b, rcond=None)[0]
         if not np.all(np.isfinite(t)) or t[2] <= 0:
             return None
@@ -125,7 +128,8 @@ def fit_translation(R: np.ndarray, t: np.ndarray, points: np.ndarray, K: np.ndar
 
 def refine_batch(R: np.ndarray, t: np.ndarray, obj_ids: np.ndarray, K: np.ndarray,
                  boxes: np.ndarray, objects, frame_sizes: np.ndarray | None = None,
-                 use: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 use: np.ndarray | None = None,
+                 fit_unrefined: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Box refinement of a batch of decoded poses, as every decoder applies it.
 
     Args:
@@ -137,6 +141,8 @@ def refine_batch(R: np.ndarray, t: np.ndarray, obj_ids: np.ndarray, K: np.ndarra
             `box_fit` too are refined.
         frame_sizes: (B, 2) or (2,) (W, H) [px]; None: no frame-edge check.
         use: (B,) bool, rows to fit (default: all with a finite translation in front).
+        fit_unrefined: also fit the objects without a `box_fit` (only the raw fits, which
+            `poselectr fit-depth` learns from, use them; decoders skip that work).
 
     Returns:
         (B, 3) refined translations [m] (rows without a refinement unchanged) and (B, 3) the box
@@ -149,14 +155,17 @@ def refine_batch(R: np.ndarray, t: np.ndarray, obj_ids: np.ndarray, K: np.ndarra
     sizes = None if frame_sizes is None else np.broadcast_to(np.asarray(frame_sizes), (B, 2))
     use = np.ones(B, bool) if use is None else np.asarray(use, bool)
     use = use & np.all(np.isfinite(t), axis=1) & (t[:, 2] > 0)
-    by_id = {o.obj_id: o for o in objects}
+    by_id = {o.obj_id: o for o in objects if o.outline and (o.box_fit or fit_unrefined)}
+    outlines: dict[int, np.ndarray] = {}  # converted once per call, for the objects it sees
     refined, fits = t.copy(), np.full((B, 3), np.nan)
     for i in np.flatnonzero(use):
         o = by_id.get(int(obj_ids[i]))
-        if o is None or not o.outline:
+        if o is None:
             continue
         size = None if sizes is None else (int(sizes[i][0]), int(sizes[i][1]))
-        fit = fit_translation(R[i], t[i], np.asarray(o.outline, np.float64), K[i], boxes[i], size)
+        if o.obj_id not in outlines:
+            outlines[o.obj_id] = np.asarray(o.outline, np.float64)
+        fit = fit_translation(R[i], t[i], outlines[o.obj_id], K[i], boxes[i], size)
         if fit is None:
             continue
         fits[i] = fit

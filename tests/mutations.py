@@ -620,6 +620,14 @@ MUTANTS: list[Mutant] = [
         "the rasterised box's scale bias is left in the refined depth",
     ),
     Mutant(
+        "box-fit-single-solve",
+        "runtime/box_fit.py",
+        "ITERATIONS = 4 ",
+        "ITERATIONS = 1 ",
+        ["tests/runtime/test_box_fit.py"],
+        "never re-linearised: a start off to the side fits the wrong extreme points",
+    ),
+    Mutant(
         "mse-histogram-keeps-the-last-batch",
         "export/mse_ranges.py",
         "        self.counts += np.bincount(index, minlength=self.bins)",

@@ -36,6 +36,19 @@ def test_the_true_translation_is_recovered_from_its_box_given_the_rotation(seed)
     assert np.linalg.norm(start - t) > 0.02
 
 
+def test_the_fit_relinearises_until_its_extreme_points_settle():
+    # on a round outline the extreme point along each side moves with the viewing direction: a
+    # start 10 cm off sees other extremes than the truth, so one linear solve is not the fit
+    d = np.random.default_rng(0).normal(size=(400, 3))
+    ellipsoid = d / np.linalg.norm(d, axis=1, keepdims=True) * [0.05, 0.03, 0.04]
+    R, t = _rotation(7), np.array([0.12, -0.08, 0.55])
+    u0, u1, v0, v1 = projected_extent(R, t, ellipsoid, K)
+    box = np.array([u0 + 0.5, v0 + 0.5, u1 - u0, v1 - v0])
+    start = np.array([0.02, 0.02, 0.55 * 1.05])
+    fit = fit_translation(R, start, ellipsoid, K, box, agreement=10.0)  # every side, 100 px off
+    np.testing.assert_allclose(fit, t, atol=1e-6)  # one solve is 6 mm off in depth
+
+
 def test_box_edges_are_pixel_edges_of_bop_boxes():
     # a box of whole pixels x..x+w-1 with centres on integers spans x-0.5 .. x+w-0.5
     np.testing.assert_allclose(box_edges([10, 20, 5, 7]), [9.5, 14.5, 19.5, 26.5])
@@ -89,8 +102,11 @@ def test_refine_batch_blends_the_fit_by_its_weight_after_its_bias():
         out, fits = refine_batch(R[None], start[None], [1], K, box[None], _objects((weight, bias)))
         np.testing.assert_allclose(fits[0], t, atol=1e-6)
         np.testing.assert_allclose(out[0], (1 - weight) * start + weight * t * np.exp(-bias), atol=1e-6)
-    out, fits = refine_batch(R[None], start[None], [1], K, box[None], _objects(()))  # no box_fit: fit only
-    np.testing.assert_allclose(out[0], start) and np.testing.assert_allclose(fits[0], t, atol=1e-6)
+    out, fits = refine_batch(R[None], start[None], [1], K, box[None], _objects(()))  # no box_fit
+    assert np.isnan(fits).all() and np.allclose(out[0], start)  # no work for a decoder
+    out, fits = refine_batch(R[None], start[None], [1], K, box[None], _objects(()), fit_unrefined=True)
+    np.testing.assert_allclose(out[0], start)
+    np.testing.assert_allclose(fits[0], t, atol=1e-6)  # the raw fit fit-depth learns from
     out, fits = refine_batch(R[None], start[None], [1], K, box[None], _objects(outline=()))
     assert np.isnan(fits).all() and np.allclose(out[0], start)
 
@@ -116,6 +132,10 @@ def test_box_fit_travels_in_the_metadata_as_schema_3_and_bad_values_are_refused(
     d = json.loads(meta.to_json())
     assert d["schema_version"] == 3 and ModelMetadata.from_json(meta.to_json()) == meta
     assert json.loads(replace(meta, objects=_objects(())).to_json())["schema_version"] == 1
-    d["objects"][0]["box_fit"] = [1.5, 0.0]
-    with pytest.raises(MetadataError, match="box_fit must be"):
+    for bad in ([1.5, 0.0], 0.25, None, "ab", [0.25, float("nan")]):
+        d["objects"][0]["box_fit"] = bad
+        with pytest.raises(MetadataError, match=r"object 1: box_fit must be .*fit-depth"):
+            ModelMetadata.from_json(json.dumps(d))
+    d["objects"][0].update(box_fit=[0.25, 0.0], outline=[])  # a refinement that could not run
+    with pytest.raises(MetadataError, match="object 1: box_fit needs the object's outline"):
         ModelMetadata.from_json(json.dumps(d))
