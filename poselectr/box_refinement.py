@@ -37,7 +37,7 @@ def box_fits(records: Sequence, objects: Sequence[ObjectInfo]) -> np.ndarray:
     _, f = refine_batch(np.array([r.R_est for r in sel]), np.array([r.t_est for r in sel]),
                         np.array([r.obj_id for r in sel]), np.array([r.K for r in sel]),
                         np.array([r.det_box for r in sel]), plain,
-                        np.array([r.frame_size for r in sel]))
+                        np.array([r.frame_size for r in sel]), fit_unrefined=True)
     fits[rows] = f
     return fits
 

@@ -52,17 +52,26 @@ def _point(p: Any) -> tuple[float, float, float]:
     return (x, y, z)
 
 
-def _depth_correction(c: Any) -> tuple[float, ...]:
-    c = tuple(float(v) for v in c)
-    if len(c) not in (0, 2) or not all(math.isfinite(v) for v in c):
-        raise ValueError(f"depth_correction must be two finite numbers (c0, c1) or empty, got {c}")
+def _numbers(c: Any, field: str, what: str) -> tuple[float, ...]:
+    """A list of two finite numbers, or empty; a ValueError naming `field` otherwise."""
+    try:
+        c = tuple(float(v) for v in c) if isinstance(c, (list, tuple)) else None
+    except (TypeError, ValueError):
+        c = None
+    if c is None or len(c) not in (0, 2) or not all(math.isfinite(v) for v in c):
+        raise ValueError(f"{field} must be {what} or empty (`poselectr fit-depth` writes it)")
     return c
 
 
+def _depth_correction(c: Any) -> tuple[float, ...]:
+    return _numbers(c, "depth_correction", "two finite numbers (c0, c1)")
+
+
 def _box_fit(c: Any) -> tuple[float, ...]:
-    c = tuple(float(v) for v in c)
-    if len(c) not in (0, 2) or not all(math.isfinite(v) for v in c) or (c and not 0.0 <= c[0] <= 1.0):
-        raise ValueError(f"box_fit must be (weight in [0, 1], log_bias) or empty, got {c}")
+    what = "(weight in [0, 1], log_bias)"
+    c = _numbers(c, "box_fit", what)
+    if c and not 0.0 <= c[0] <= 1.0:
+        raise ValueError(f"box_fit must be {what} or empty (`poselectr fit-depth` writes it), got {c}")
     return c
 
 
@@ -114,13 +123,21 @@ class ObjectInfo:
     def from_dict(cls, d: dict[str, Any]) -> ObjectInfo:
         """From its JSON form (model metadata, checkpoints); KeyError / ValueError / TypeError
         on a missing or malformed field, for the caller to name its file."""
-        return cls(obj_id=int(d["obj_id"]), name=str(d["name"]), diameter=float(d["diameter"]),
+        obj_id = int(d["obj_id"])
+        try:
+            outline = tuple(_point(p) for p in d.get("outline", ()))
+            box_fit = _box_fit(d.get("box_fit", ()))
+            if box_fit and not outline:  # refine_batch would skip it without a word
+                raise ValueError("box_fit needs the object's outline (export with --models, or "
+                                 "refit with `poselectr fit-depth`)")
+            depth_correction = _depth_correction(d.get("depth_correction", ()))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"object {obj_id}: {e}") from None
+        return cls(obj_id=obj_id, name=str(d["name"]), diameter=float(d["diameter"]),
                    symmetric=bool(d["symmetric"]),
                    bbox_min=tuple(float(v) for v in d["bbox_min"]),
                    bbox_size=tuple(float(v) for v in d["bbox_size"]),
-                   outline=tuple(_point(p) for p in d.get("outline", ())),
-                   depth_correction=_depth_correction(d.get("depth_correction", ())),
-                   box_fit=_box_fit(d.get("box_fit", ())))
+                   outline=outline, depth_correction=depth_correction, box_fit=box_fit)
 
     def corners(self) -> list[tuple[float, float, float]]:
         """The 8 corners [m] of the model's axis-aligned 3D box."""

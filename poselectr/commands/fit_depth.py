@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     # refitting a corrected checkpoint starts again from the model's own translation
     raw = tuple(replace(o, depth_correction=(), box_fit=()) for o in objects_from_checkpoint(ckpt))
     if args.box_weight > 0:
-        raw = with_outlines(raw, args.data, "--data")
+        # an object the root lacks has no crops either: it is left unrefined (warned below)
+        raw = with_outlines(raw, args.data, "--data", missing_ok=True)
     m = cfg.model
     crops = evaluation_set(args.data, args.split, raw, m.input_size, m.translation, m.rotation,
                            limit=args.limit, targets=args.targets, detections=args.detections)
@@ -135,8 +136,9 @@ def run(args: argparse.Namespace) -> int:
           f"{before['threshold_k']}d {b:.1f}% -> {h:.1f}% ({h - b:+.1f}, 95% interval {lo:+.1f} .. {hi:+.1f}; "
           f"{change['gained']} crops gained, {change['lost']} lost)")
     if h < b:
-        print("warning: the correction loses on held-out images of this root; the model's depth "
-              "is not biased by the off-axis angle here, or the root holds too few crops", file=sys.stderr)
+        print("warning: the corrections lose on held-out images of this root; the model's depth "
+              "is not biased by the off-axis angle here (refit with --box-weight 0 to tell which), "
+              "or the root holds too few crops", file=sys.stderr)
     # the model users get (an --ema last.pt's average), not a training state to resume
     payload = {k: ckpt[k] for k in ("epoch", "history", "best_metric") if k in ckpt}
     payload.update(config=ckpt["config"], model=model.state_dict(),

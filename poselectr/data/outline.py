@@ -44,12 +44,14 @@ def outline_points(vertices: np.ndarray, n: int = OUTLINE_POINTS) -> np.ndarray:
     return hull[chosen]
 
 
-def with_outlines(objects: tuple, root: Path, flag: str = "--models") -> tuple:
-    """`objects` with the outlines of the meshes under BOP root `root` filled in where missing.
+def with_outlines(objects: tuple, root: Path, flag: str = "--models", missing_ok: bool = False) -> tuple:
+    """`objects` with the outlines of the meshes under BOP root `root` filled in where missing
+    (with `missing_ok`, the objects `root` lacks are left without one).
 
     Raises:
-        PoselectrError: `root` lacks one of the objects, or holds an object of another size
-            (the diameters differ by more than 1%: not the meshes the model was trained on).
+        PoselectrError: `root` lacks one of the objects (unless `missing_ok`), or holds an
+            object of another size (the diameters differ by more than 1%: not the meshes the
+            model was trained on).
     """
     from dataclasses import replace
 
@@ -62,6 +64,9 @@ def with_outlines(objects: tuple, root: Path, flag: str = "--models") -> tuple:
             out.append(o)
             continue
         if o.obj_id not in reader.objects:
+            if missing_ok:
+                out.append(o)
+                continue
             raise PoselectrError(f"{flag} {root} has no object {o.obj_id} ({o.name}); pass the BOP "
                                  "root the model was trained on")
         theirs = reader.objects[o.obj_id].diameter

@@ -57,5 +57,8 @@ def test_outlines_are_filled_from_the_bop_root_and_checked_against_it(small_bop)
     assert with_outlines(kept, small_bop)[0].outline == ((0.0, 0.0, 0.0),)  # its own are kept
     with pytest.raises(PoselectrError, match="has no object 99"):
         with_outlines((replace(old[0], obj_id=99),), small_bop)
+    # fit-depth on a root with some of the objects: the others stay without (and unrefined)
+    partial = with_outlines((replace(old[0], obj_id=99),) + old[1:], small_bop, missing_ok=True)
+    assert partial[0].outline == () and partial[1:] == fresh[1:]
     with pytest.raises(PoselectrError, match="the BOP root the model was trained on"):
         with_outlines((replace(old[0], diameter=old[0].diameter * 1.2),), small_bop)
