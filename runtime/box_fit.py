@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-AGREEMENT = 0.06  # a side further than this x box side from the estimate's projection: not used
+AGREEMENT = 0.06  # a side further than this x the box's extent from the estimate's projection: not used
 ITERATIONS = 4  # the extreme points settle after two or three re-linearisations
 BORDER_PX = 1.0  # a side this close to the frame's edge may be cut by it
 
@@ -51,14 +51,18 @@ def sides_to_fit(R: np.ndarray, t: np.ndarray, points: np.ndarray, K: np.ndarray
                  frame_size: tuple[int, int] | None, agreement: float | None = None) -> np.ndarray:
     """(4,) bool: which sides (left, right, top, bottom) of `box` bound the object itself.
 
-    A side more than `agreement` times the box's longer side from the estimate's projection is
-    left out: inside it, the object is taken as occluded there; outside it, the box as loose. A
+    A side more than `agreement` times the box's extent along its axis (the width for left and
+    right, the height for top and bottom) from the estimate's projection is left out: inside it,
+    the object is taken as occluded there; outside it, the box as loose. (One tolerance from the
+    longer side let a long thin box's short pair through with its height half wrong, and that
+    pair alone then set the depth.) A
     side within `BORDER_PX` of the frame's edge (`frame_size` (W, H) [px]; None: no edge check)
     may be cut by it and is left out too.
     """
     edges = box_edges(box)
     ext = projected_extent(R, t, points, K)
-    tol = (AGREEMENT if agreement is None else agreement) * max(float(box[2]), float(box[3]))
+    a = AGREEMENT if agreement is None else agreement
+    tol = a * np.array([box[2], box[2], box[3], box[3]], np.float64)
     # inside the projection: occluded there; outside it: a loose box (a hand-drawn one), which
     # would pull the object nearer
     keep = np.abs(edges - ext) < tol

@@ -599,7 +599,7 @@ MUTANTS: list[Mutant] = [
         "box-fit-takes-loose-boxes",
         "runtime/box_fit.py",
         "    keep = np.abs(edges - ext) < tol",
-        "    keep = edges - ext < tol\n    keep[[1, 3]] = ext[[1, 3]] - edges[[1, 3]] < tol",
+        "    keep = edges - ext < tol\n    keep[[1, 3]] = ext[[1, 3]] - edges[[1, 3]] < tol[[1, 3]]",
         ["tests/runtime/test_box_fit.py"],
         "a loose, hand-drawn box is fitted as tight: the object pulled towards the camera",
     ),
@@ -618,6 +618,14 @@ MUTANTS: list[Mutant] = [
         "weight * fit",
         ["tests/runtime/test_box_fit.py"],
         "the rasterised box's scale bias is left in the refined depth",
+    ),
+    Mutant(
+        "box-fit-one-tolerance-for-both-axes",
+        "runtime/box_fit.py",
+        "    tol = a * np.array([box[2], box[2], box[3], box[3]], np.float64)",
+        "    tol = a * max(float(box[2]), float(box[3]))",
+        ["tests/runtime/test_box_fit.py"],
+        "a long thin box's short sides pass with the height half wrong and set the depth alone",
     ),
     Mutant(
         "box-fit-single-solve",

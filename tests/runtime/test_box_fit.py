@@ -78,6 +78,19 @@ def test_a_loose_box_is_not_taken_for_the_objects_size():
     np.testing.assert_allclose(out[0], start)
 
 
+def test_a_thin_boxs_short_sides_are_held_to_their_own_extent():
+    # a 200 x 20 x 20 mm rod seen side on, its left end occluded: a 3-deg tilt makes its projected
+    # height 50% too tall; held to the box's width the top and bottom would pass and fix the depth
+    rod = np.array([[x, y, z] for x in (-0.1, 0.1) for y in (-0.01, 0.01) for z in (-0.01, 0.01)])
+    R, t = np.eye(3), np.array([0.0, 0.0, 0.6])
+    u0, u1, v0, v1 = projected_extent(R, t, rod, K)
+    box = np.array([u0 + 0.5 + 40, v0 + 0.5, u1 - u0 - 40, v1 - v0])  # 40 px of it hidden
+    c, s = np.cos(np.deg2rad(3)), np.sin(np.deg2rad(3))
+    tilted = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    assert sides_to_fit(tilted, t, rod, K, box, None).tolist() == [False, True, False, False]
+    assert fit_translation(tilted, t, rod, K, box) is None  # no pair left: the depth stays
+
+
 def test_sides_on_the_frame_edge_are_left_out_and_a_box_without_a_pair_gives_none():
     R, t = _rotation(2), np.array([0.0, 0.0, 0.7])
     box = _box_of(R, t)
