@@ -141,8 +141,8 @@ def refine_batch(R: np.ndarray, t: np.ndarray, obj_ids: np.ndarray, K: np.ndarra
         obj_ids: (B,) BOP object ids.
         K: (B, 3, 3) or (3, 3) camera matrices [px].
         boxes: (B, 4) detection boxes (x, y, w, h) [px] the crops were cut around.
-        objects: the model's `ObjectInfo`s; those with an outline are fitted, those with a
-            `box_fit` too are refined.
+        objects: the model's `ObjectInfo`s; those with an outline and a `box_fit` are fitted
+            and refined (with `fit_unrefined`, every one with an outline is fitted).
         frame_sizes: (B, 2) or (2,) (W, H) [px]; None: no frame-edge check.
         use: (B,) bool, rows to fit (default: all with a finite translation in front).
         fit_unrefined: also fit the objects without a `box_fit` (only the raw fits, which
