@@ -3,11 +3,11 @@
 Export writes it, the runtime reads it: input size, normalization, colour order, translation
 and rotation parameterization (files without `rotation` predate it and are egocentric), objects
 (ids, names, diameters [m], symmetry, 3D box [m], outline points [m] for tracking, the fitted
-off-axis depth correction, the fitted box refinement), the model
+off-axis depth correction, the fitted box refinement, the paint check's points and spins), the model
 config and the calibration set's hash. One JSON document under the key ``poselectr``.
 
 Model I/O, fixed since schema version 1 (version 2 adds the objects' depth corrections, version 3
-their box refinements):
+their box refinements, version 4 their paint checks):
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
             ``obj_index`` (B,) int64, index into `objects` (not the BOP object id)
             ``crop_geometry`` (B, 3) float32, only where `crop_geometry` is true: each crop's
@@ -31,9 +31,10 @@ METADATA_KEY = "poselectr"
 # Version 2 adds `ObjectInfo.depth_correction`. Files without one are still written as version 1,
 # so older runtimes read them; a runtime from before version 2 refuses a corrected file ("upgrade
 # the runtime") instead of silently decoding it without its correction.
-# Version 3 adds `ObjectInfo.box_fit`, written only by files that carry one, for the same reason.
-SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+# Version 3 adds `ObjectInfo.box_fit`, written only by files that carry one, for the same reason;
+# version 4 `ObjectInfo.paint` and `spins` (`runtime.paint_check`).
+SCHEMA_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 INPUT_IMAGE = "image"
 INPUT_OBJECT = "obj_index"
 INPUT_GEOMETRY = "crop_geometry"
@@ -75,6 +76,28 @@ def _box_fit(c: Any) -> tuple[float, ...]:
     return c
 
 
+def _rows(c: Any, field: str, width: int, what: str) -> tuple[tuple[float, ...], ...]:
+    """A list of rows of `width` finite numbers, or empty; a ValueError naming `field` otherwise."""
+    try:
+        rows = tuple(tuple(float(v) for v in r) for r in c)
+    except (TypeError, ValueError):
+        rows = None
+    if rows is None or not all(len(r) == width and all(math.isfinite(v) for v in r) for r in rows):
+        raise ValueError(f"{field} must be rows of {width} finite numbers ({what}) or empty "
+                         "(`poselectr fit-depth --paint-check` writes it)")
+    return rows
+
+
+def _spins(c: Any) -> tuple[tuple[float, ...], ...]:
+    rows = _rows(c, "spins", 9, "3x3 rotations, row-major")
+    for r in rows:
+        S = np.array(r).reshape(3, 3)
+        if np.abs(S @ S.T - np.eye(3)).max() > 1e-3 or np.linalg.det(S) < 0:
+            raise ValueError(f"spins must be rotations (`poselectr fit-depth --paint-check` writes "
+                             f"them), got {list(r)}")
+    return rows
+
+
 def depth_coefficients(objects: Sequence[ObjectInfo], obj_ids: Sequence[int]) -> np.ndarray:
     """(B, 2) `runtime.geometry.correct_depth` coefficients of the objects `obj_ids` (B,) name;
     zeros for objects without a correction."""
@@ -84,9 +107,11 @@ def depth_coefficients(objects: Sequence[ObjectInfo], obj_ids: Sequence[int]) ->
 
 def same_depth_correction(a: Sequence[ObjectInfo], b: Sequence[ObjectInfo]) -> bool:
     """Whether two object lists (of a checkpoint, of model files) decode translations alike: the
-    same depth corrections, box refinements and, where those are on, outlines."""
+    same depth corrections, box refinements and, where those are on, outlines, and the same
+    paint checks."""
     def decoding(objects: Sequence[ObjectInfo]) -> list:
-        return [(o.depth_correction, o.box_fit, o.outline if o.box_fit else ()) for o in objects]
+        return [(o.depth_correction, o.box_fit, o.outline if o.box_fit else (), o.paint, o.spins)
+                for o in objects]
 
     return decoding(a) == decoding(b)
 
@@ -107,6 +132,12 @@ class ObjectInfo:
     `box_fit`: (weight, log_bias) of `runtime.box_fit.refine_batch`, fitted on validation
     scenes by `poselectr fit-depth` (needs `outline`); decoders apply it to boxes from outside
     (a detector, a boxes file), not to boxes the tracker made. Empty: none.
+
+    `paint`: (x, y, z [m], nx, ny, nz, r, g, b [0-255]) surface points, and `spins`: row-major
+    3x3 rotations of the model frame onto its own shape that the object's paint breaks (turns
+    about an axis of revolution), for `runtime.paint_check`; `poselectr fit-depth
+    --paint-check` writes both, for the objects whose validation crops it helps. Decoders given
+    the crops keep the spin whose paint matches best. Empty: none.
     """
 
     obj_id: int
@@ -118,6 +149,8 @@ class ObjectInfo:
     outline: tuple[tuple[float, float, float], ...] = ()
     depth_correction: tuple[float, ...] = ()
     box_fit: tuple[float, ...] = ()
+    paint: tuple[tuple[float, ...], ...] = ()
+    spins: tuple[tuple[float, ...], ...] = ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ObjectInfo:
@@ -131,13 +164,19 @@ class ObjectInfo:
                 raise ValueError("box_fit needs the object's outline (export with --models, or "
                                  "refit with `poselectr fit-depth`)")
             depth_correction = _depth_correction(d.get("depth_correction", ()))
+            paint = _rows(d.get("paint", ()), "paint", 9, "point, normal, colour")
+            spins = _spins(d.get("spins", ()))
+            if bool(paint) != bool(spins):  # the check needs both; one alone does nothing
+                raise ValueError("paint and spins come together (`poselectr fit-depth --paint-check` "
+                                 "writes both)")
         except (TypeError, ValueError) as e:
             raise ValueError(f"object {obj_id}: {e}") from None
         return cls(obj_id=obj_id, name=str(d["name"]), diameter=float(d["diameter"]),
                    symmetric=bool(d["symmetric"]),
                    bbox_min=tuple(float(v) for v in d["bbox_min"]),
                    bbox_size=tuple(float(v) for v in d["bbox_size"]),
-                   outline=outline, depth_correction=depth_correction, box_fit=box_fit)
+                   outline=outline, depth_correction=depth_correction, box_fit=box_fit,
+                   paint=paint, spins=spins)
 
     def corners(self) -> list[tuple[float, float, float]]:
         """The 8 corners [m] of the model's axis-aligned 3D box."""
@@ -184,10 +223,11 @@ class ModelMetadata:
         if not d["crop_geometry"]:
             del d["crop_geometry"]  # files of two-input models stay readable by runtimes before it
         for o in d["objects"]:
-            for key in ("depth_correction", "box_fit"):
+            for key in ("depth_correction", "box_fit", "paint", "spins"):
                 if not o[key]:
                     del o[key]  # files without them stay byte-identical
-        d["schema_version"] = (3 if any(o.box_fit for o in self.objects)
+        d["schema_version"] = (4 if any(o.spins for o in self.objects)
+                               else 3 if any(o.box_fit for o in self.objects)
                                else 2 if any(o.depth_correction for o in self.objects) else 1)
         return json.dumps(d, sort_keys=True)
 

@@ -193,7 +193,7 @@ class PosePipeline:
         outputs = (self.session.infer(batch, index, crop_geometry(K, squares) if self.metadata.crop_geometry else None)
                    if dets else np.zeros((0, 12), np.float32))
         t2 = time.perf_counter()
-        poses = decode_outputs(outputs, dets, squares, K, self.metadata, (w, h)) if dets else []
+        poses = decode_outputs(outputs, dets, squares, K, self.metadata, (w, h), batch) if dets else []
         t3 = time.perf_counter()
         self.last_timings = StageTimings(
             capture=capture_ms,

@@ -16,6 +16,7 @@ import numpy as np
 from runtime.box_fit import refine_batch
 from runtime.geometry import decode_pose
 from runtime.metadata import ModelMetadata, depth_coefficients
+from runtime.paint_check import resolve_batch
 
 
 class Detection(NamedTuple):
@@ -81,6 +82,7 @@ def decode_outputs(
     K: np.ndarray,
     metadata: ModelMetadata,
     frame_size: tuple[int, int] | None = None,
+    crops: np.ndarray | None = None,
 ) -> list[Pose]:
     """Turn a batch of network outputs into poses.
 
@@ -93,6 +95,8 @@ def decode_outputs(
             box refinements).
         frame_size: (W, H) [px] of the frame, so the box refinement leaves out box sides on
             its edge; None: no edge check.
+        crops: (B, 3, S, S) the network's inputs, for the paint check of the objects that carry
+            one (`runtime.paint_check`); None: no paint check.
 
     Returns:
         B poses in input order; rows that cannot be poses are flagged ``valid=False``.
@@ -121,6 +125,10 @@ def decode_outputs(
             t[rows], _ = refine_batch(R[rows], t[rows], [detections[i].obj_id for i in rows], K,
                                       np.array([detections[i].box for i in rows], np.float64),
                                       metadata.objects, frame_size)
+        if crops is not None:
+            rows = np.flatnonzero(ok)
+            R[rows], _ = resolve_batch(R[rows], t[rows], [detections[i].obj_id for i in rows],
+                                       np.asarray(crops)[rows], K, squares[rows], metadata.objects)
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):

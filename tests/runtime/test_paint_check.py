@@ -1,0 +1,197 @@
+"""The paint check: of an object's spins about its axis of revolution, the one whose paint
+matches the crop replaces the network's rotation."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime import paint_check as pc
+from runtime.metrics import rotation_error_deg
+
+SIZE = 160
+K_CROP = np.array([[600.0, 0.0, 80.0], [0.0, 600.0, 80.0], [0.0, 0.0, 1.0]])
+
+
+def rx(deg: float) -> np.ndarray:
+    c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def painted_bar(n: int = 800, seed: int = 0) -> np.ndarray:
+    """(n, 9) a 200 x 50 mm cylinder about x: red on its +z quarter, white on +y, grey elsewhere."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.1, 0.1, n)
+    a = rng.uniform(0, 2 * np.pi, n)
+    normals = np.stack([np.zeros(n), np.cos(a), np.sin(a)], axis=1)
+    points = np.stack([x, 0.025 * np.cos(a), 0.025 * np.sin(a)], axis=1)
+    rgb = np.tile([120.0, 120.0, 120.0], (n, 1))
+    rgb[normals[:, 2] > 0.7] = (220, 20, 20)
+    rgb[normals[:, 1] > 0.7] = (250, 250, 250)
+    return np.concatenate([points, normals, rgb], axis=1)
+
+
+def render(paint: np.ndarray, R: np.ndarray, t: np.ndarray, background: float = 0.3) -> np.ndarray:
+    """(3, S, S) float crop: the paint splatted far to near, normalised like the network's input."""
+    cam = paint[:, :3] @ R.T + t
+    facing = np.einsum("ij,ij->i", paint[:, 3:6] @ R.T, cam) < 0
+    uvw = cam @ K_CROP.T
+    uv = uvw[:, :2] / uvw[:, 2:]
+    img = np.full((SIZE, SIZE, 3), background * 255, np.float32)
+    for i in np.argsort(-cam[:, 2]):
+        if facing[i]:
+            cv2.circle(img, tuple(int(round(v)) for v in uv[i]), 3, tuple(float(c) for c in paint[i, 6:9]), -1)
+    return ((img / 255.0 - 0.45) / 0.225).transpose(2, 0, 1)
+
+
+SPINS = np.array([rx(d) for d in range(15, 360, 15)])
+R_TRUE = np.array([[np.cos(0.4), 0, np.sin(0.4)], [0, 1, 0], [-np.sin(0.4), 0, np.cos(0.4)]]) @ rx(30)
+# the bar across the view (model x near camera x), turned 23 deg out of the image plane
+T = np.array([0.0, 0.0, 0.5])
+
+
+@pytest.mark.parametrize("spin_off", [45.0, 90.0, 180.0, 285.0])
+def test_best_spin_recovers_the_spin_the_paint_shows(spin_off):
+    paint = painted_bar()
+    crop = render(paint, R_TRUE, T)
+    R, k = pc.best_spin(crop, K_CROP, R_TRUE @ rx(spin_off), T, paint, SPINS, 0.004)
+    assert k >= 0
+    assert rotation_error_deg(R, R_TRUE) < 1.0
+
+
+def test_right_spin_is_kept():
+    paint = painted_bar()
+    R, k = pc.best_spin(render(paint, R_TRUE, T), K_CROP, R_TRUE, T, paint, SPINS, 0.004)
+    assert k == -1 and np.array_equal(R, R_TRUE)
+
+
+def test_crop_without_paint_keeps_the_estimate():
+    paint = painted_bar()
+    flat = np.zeros((3, SIZE, SIZE))
+    R_est = R_TRUE @ rx(90)
+    R, k = pc.best_spin(flat, K_CROP, R_est, T, paint, SPINS, 0.004)
+    assert k == -1 and np.array_equal(R, R_est)
+
+
+def test_margin_guards_the_estimate():
+    paint = painted_bar()
+    crop = render(paint, R_TRUE, T)
+    R_est = R_TRUE @ rx(90)
+    scores = pc.paint_agreement(crop, K_CROP, np.array([R_est, R_TRUE]), T, paint, 0.004)
+    gain = scores[1] - scores[0]
+    assert gain > 0.1
+    _, k = pc.best_spin(crop, K_CROP, R_est, T, paint, SPINS, 0.004, margin=gain + 0.01)
+    assert k == -1
+
+
+def test_object_out_of_the_crop_scores_minus_one():
+    paint = painted_bar()
+    far_off = np.array([5.0, 0.0, 0.5])
+    assert pc.paint_agreement(np.ones((3, SIZE, SIZE)), K_CROP, R_TRUE[None], far_off, paint, 0.004)[0] == -1.0
+
+
+def test_visible_points_hides_what_is_behind_a_nearer_point():
+    z = np.array([[1.0, 1.2, 1.2, 1.0]])
+    uv = np.array([[[10.0, 10.0], [10.5, 10.5], [60.0, 10.0], [200.0, 10.0]]])  # the last off the crop
+    seen = pc.visible_points(z, np.ones((1, 4), bool), uv, SIZE, 0.01)
+    assert seen.tolist() == [[True, False, True, False]]
+    assert not pc.visible_points(z, np.zeros((1, 4), bool), uv, SIZE, 0.01).any()  # facing away
+
+
+def test_facing_is_decided_in_the_camera_frame():
+    # a point with its normal toward -z in the model, turned half round x: now faces away
+    paint = np.array([[0.0, 0.0, -0.01, 0.0, 0.0, -1.0, 255.0, 0.0, 0.0]] * pc.MIN_POINTS)
+    paint[:, 0] = np.linspace(-0.02, 0.02, pc.MIN_POINTS)
+    paint[:, 7] = np.linspace(0.0, 255.0, pc.MIN_POINTS)  # paint that varies, so it correlates
+    crop = np.random.default_rng(0).random((3, SIZE, SIZE))
+    t = np.array([0.0, 0.0, 0.5])
+    scores = pc.paint_agreement(crop, K_CROP, np.array([np.eye(3), rx(180)]), t, paint, 0.004)
+    assert scores[0] > -1.0 and scores[1] == -1.0
+
+
+def test_rotated_matches_per_rotation_products():
+    rng = np.random.default_rng(1)
+    pts, R = rng.normal(size=(7, 3)), rng.normal(size=(4, 3, 3))
+    np.testing.assert_allclose(pc._rotated(pts, R), np.stack([pts @ r.T for r in R]), atol=1e-12)
+
+
+def test_crop_camera_maps_the_box_onto_the_crop():
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    Kc = pc.crop_camera(K, np.array([400.0, 300.0, 80.0]), SIZE)
+    corner = Kc @ np.linalg.solve(K, np.array([360.0, 260.0, 1.0]))  # the box's top-left corner
+    np.testing.assert_allclose(corner[:2] / corner[2], [0.0, 0.0], atol=1e-9)
+
+
+def test_resolve_batch_checks_only_objects_with_spins_and_finite_rows():
+    from runtime.metadata import ObjectInfo
+
+    paint = painted_bar()
+    bar = ObjectInfo(9, "bar", 0.2, False, (-0.1, -0.025, -0.025), (0.2, 0.05, 0.05),
+                     paint=tuple(map(tuple, paint.tolist())), spins=tuple(tuple(s.ravel()) for s in SPINS))
+    plain = ObjectInfo(1, "plain", 0.2, False, (-0.1, -0.025, -0.025), (0.2, 0.05, 0.05))
+    crop = render(paint, R_TRUE, T)
+    R_est = R_TRUE @ rx(90)
+    R = np.array([R_est, R_est, np.full((3, 3), np.nan)])
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    square = np.array([320.0 - 80, 240.0 - 80, SIZE])  # K_CROP's crop of this frame
+    out, chosen = pc.resolve_batch(R, np.tile(T, (3, 1)), [9, 1, 9], np.stack([crop] * 3), K,
+                                   np.tile(square + [80, 80, 0], (3, 1)), [bar, plain])
+    assert rotation_error_deg(out[0], R_TRUE) < 1.0 and chosen[0] >= 0
+    assert np.array_equal(out[1], R_est) and chosen[1] == -1
+    assert chosen[2] == -1 and np.isnan(out[2]).all()
+
+
+def test_agreement_ignores_the_light_level_and_colour_cast():
+    paint = painted_bar()
+    crop = render(paint, R_TRUE, T)
+    cast = crop * np.array([0.6, 0.8, 0.7])[:, None, None] + np.array([0.9, -0.4, 0.3])[:, None, None]
+    poses = np.array([R_TRUE, R_TRUE @ rx(90), R_TRUE @ rx(200)])
+    a = pc.paint_agreement(crop, K_CROP, poses, T, paint, 0.004)
+    b = pc.paint_agreement(cast, K_CROP, poses, T, paint, 0.004)
+    np.testing.assert_allclose(a, b, atol=0.05)
+    assert a[0] > a[1] + 0.1 and a[0] > a[2] + 0.1
+
+
+def test_paint_check_travels_in_the_metadata_as_schema_4_and_bad_values_are_refused():
+    import json
+    from dataclasses import replace
+
+    from runtime.metadata import MetadataError, ModelMetadata, ObjectInfo
+
+    paint = tuple(map(tuple, painted_bar(40).tolist()))
+    spins = tuple(tuple(s.ravel().tolist()) for s in SPINS)
+    obj = ObjectInfo(9, "bar", 0.2, False, (-0.1, -0.025, -0.025), (0.2, 0.05, 0.05), paint=paint, spins=spins)
+    meta = ModelMetadata(input_size=64, objects=(obj,))
+    d = json.loads(meta.to_json())
+    assert d["schema_version"] == 4 and ModelMetadata.from_json(meta.to_json()) == meta
+    plain = json.loads(replace(meta, objects=(replace(obj, paint=(), spins=()),)).to_json())
+    assert plain["schema_version"] == 1 and "paint" not in plain["objects"][0]
+    for key, bad, phrase in (("spins", [[1.0] * 9], "spins must be rotations"),
+                             ("spins", [[1.0] * 4], "spins must be rows of 9"),
+                             ("paint", [[0.0] * 8], "paint must be rows of 9"),
+                             ("paint", "abc", "paint must be rows of 9"),
+                             ("spins", [], "paint and spins come together")):
+        broken = json.loads(meta.to_json())
+        broken["objects"][0][key] = bad
+        with pytest.raises(MetadataError, match=f"object 9: {phrase}.*fit-depth --paint-check"):
+            ModelMetadata.from_json(json.dumps(broken))
+
+
+def test_decode_outputs_runs_the_check_only_when_given_the_crops():
+    from runtime.metadata import ModelMetadata, ObjectInfo
+    from runtime.postprocess import Detection, decode_outputs
+
+    paint = painted_bar()
+    obj = ObjectInfo(9, "bar", 0.2, False, (-0.1, -0.025, -0.025), (0.2, 0.05, 0.05),
+                     paint=tuple(map(tuple, paint.tolist())), spins=tuple(tuple(s.ravel()) for s in SPINS))
+    meta = ModelMetadata(input_size=SIZE, objects=(obj,), translation="absolute", rotation="egocentric")
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    squares = np.array([[320.0, 240.0, SIZE]])  # the frame's crop whose camera is K_CROP
+    R_est = R_TRUE @ rx(120)
+    raw = np.concatenate([R_est.ravel(), T])[None]
+    crop = render(paint, R_TRUE, T)[None]
+    checked = decode_outputs(raw, [Detection(9, None)], squares, K, meta, crops=crop)[0]
+    assert rotation_error_deg(checked.R, R_TRUE) < 1.0
+    unchecked = decode_outputs(raw, [Detection(9, None)], squares, K, meta)[0]
+    assert rotation_error_deg(unchecked.R, R_est) < 1e-6
