@@ -25,6 +25,7 @@ from runtime.box_fit import refine_batch
 from runtime.errors import PoselectrError
 from runtime.geometry import crop_geometry, decode_pose
 from runtime.metadata import ObjectInfo, depth_coefficients
+from runtime.paint_check import resolve_batch
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -182,8 +183,9 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
             torch (converted with np.asarray).
         translation: the model's translation mode.
         rotation: the model's rotation mode.
-        objects: the model's objects, whose depth corrections (`ObjectInfo.depth_correction`)
-            are applied as the runtime applies them; none given: uncorrected.
+        objects: the model's objects, whose depth corrections (`ObjectInfo.depth_correction`),
+            box refinements and paint checks are applied as the runtime applies them; none
+            given: uncorrected.
     """
     objects = tuple(objects)
     records: list[PoseRecord] = []
@@ -196,6 +198,7 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
         if boxed:
             t, _ = refine_batch(R, t, _np(b["obj_id"]), _np(b["K"]), _np(b["det_box"]), objects,
                                 _np(b["frame_size"]))
+        R, _ = resolve_batch(R, t, _np(b["obj_id"]), _np(b["image"]), _np(b["K"]), _np(b["box"]), objects)
         for i in range(len(R)):
             records.append(PoseRecord(
                 obj_id=int(_np(b["obj_id"])[i]), scene_id=int(_np(b["scene_id"])[i]),

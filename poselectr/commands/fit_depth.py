@@ -4,8 +4,9 @@ scenes, write a checkpoint.
 The model's poses on a validation split (never the split you will report) give, per object,
 the depth bias as a function of the off-axis angle (`poselectr.depth_fit`), then the scale bias
 of the translation fitted to each detection box (`poselectr.box_refinement`, `runtime.box_fit`;
-the root's meshes give the objects' outlines); the output checkpoint is the same model with both
-in its objects, which `eval`, `export` (into the model file's metadata), `parity`, `run` and
+the root's meshes give the objects' outlines), and with `--paint-check` which objects' spins
+the paint check settles (`poselectr.paint_fit`, `runtime.paint_check`); the output checkpoint
+is the same model with them in its objects, which `eval`, `export` (into the model file's metadata), `parity`, `run` and
 `demo` apply. Before it writes, a held-out estimate is printed: ADD(-S) with the corrections
 fitted on the even image ids scored on the odd ones and vice versa.
 """
@@ -41,6 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--box-weight", type=float, default=box_refinement.DEFAULT_WEIGHT, metavar="W",
                    help="the box fit's share of the refined translation, 0..1 (default "
                         f"{box_refinement.DEFAULT_WEIGHT}; 0: no box refinement)")
+    p.add_argument("--paint-check", action="store_true",
+                   help="also fit the paint check: for each asymmetric object whose mesh is a solid of "
+                        "revolution, keep the spin about its axis whose paint matches the crop, where "
+                        "that gains on both halves of the root")
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
 
 
@@ -52,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from export.parity import flips
-    from poselectr import box_refinement, depth_fit
+    from poselectr import box_refinement, depth_fit, paint_fit
     from poselectr.checkpoint import model_from_checkpoint, save_checkpoint
     from poselectr.data.outline import with_outlines
     from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
@@ -74,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
                              "(a last.pt); write the fitted checkpoint to another file")
     files = [_readable_model_file(f, objects_from_checkpoint(ckpt), cfg, args.checkpoint) for f in args.update_model]
     # refitting a corrected checkpoint starts again from the model's own translation
-    raw = tuple(replace(o, depth_correction=(), box_fit=()) for o in objects_from_checkpoint(ckpt))
+    raw = tuple(replace(o, depth_correction=(), box_fit=(), paint=(), spins=())
+                for o in objects_from_checkpoint(ckpt))
     if args.box_weight > 0:
         # an object the root lacks has no crops either: it is left unrefined (warned below)
         raw = with_outlines(raw, args.data, "--data", missing_ok=True)
@@ -129,6 +135,17 @@ def run(args: argparse.Namespace) -> int:
         if r < d:
             print("warning: the box refinement loses on held-out images of this root; refit with "
                   "--box-weight 0", file=sys.stderr)
+    if args.paint_check:
+        fitted, gains = paint_fit.fit_objects(crops, in_sample, paint_fit.with_paint(fitted, args.data),
+                                              args.batch_size)
+        print("\n| object (a solid of revolution) | paint check's ADD(-S) gain, even ids [points] | odd ids | kept |")
+        print("|---|---:|---:|---|")
+        for o in fitted:
+            if o.name in gains:
+                g0, g1 = gains[o.name]
+                print(f"| {o.name} | {g0:+.1f} | {g1:+.1f} | {'yes' if o.spins else 'no'} |")
+        if not gains:
+            print("no asymmetric object is a solid of revolution: nothing for the paint check")
     b, h = before["mean"]["add_or_adds"], held_out["mean"]["add_or_adds"]
     change = flips(before, held_out, raw)
     lo, hi = change["change_ci95"]
@@ -146,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
                    depth_fit={"data": str(args.data), "split": args.split, "crops": len(records),
                               "limit": args.limit, "max_log_error": args.max_log_error,
                               "min_crops": args.min_crops, "box_weight": args.box_weight,
+                              "paint_check": args.paint_check,
                               "held_out_before": b, "held_out_after": h, "held_out_change_ci95": [lo, hi]})
     save_checkpoint(args.out, payload)
     print(f"wrote {args.out}: `poselectr eval`, `export`, `parity` and the runtime apply its correction")
@@ -176,13 +194,14 @@ def _readable_model_file(path: Path, objects, cfg, checkpoint: Path):
 
 
 def with_correction(proto, meta, fitted, path: Path) -> None:
-    """Write `meta` with the depth corrections, box refinements and outlines of `fitted` (same
-    objects, same order) into the model `proto` and save it at `path`, atomically."""
+    """Write `meta` with the depth corrections, box refinements, outlines and paint checks of
+    `fitted` (same objects, same order) into the model `proto` and save it at `path`, atomically."""
     from dataclasses import replace
 
     from runtime.model_file import set_metadata, write_model
 
     objects = tuple(replace(o, depth_correction=f.depth_correction, box_fit=f.box_fit,
-                            outline=f.outline or o.outline) for o, f in zip(meta.objects, fitted))
+                            outline=f.outline or o.outline, paint=f.paint, spins=f.spins)
+                    for o, f in zip(meta.objects, fitted))
     set_metadata(proto, replace(meta, objects=objects))
     write_model(proto, path)

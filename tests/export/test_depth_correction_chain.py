@@ -58,6 +58,12 @@ def test_the_fitted_checkpoint_carries_the_correction_and_eval_applies_it(checkp
     assert main(["fit-depth", "--checkpoint", str(fitted), "--data", str(small_bop), "--out", str(again), *LOOSE]) == 0
     assert objects_from_checkpoint(load_checkpoint(again)) == objects
     assert "held out (fitted on even image ids" in capsys.readouterr().out
+    # the paint check needs an asymmetric solid of revolution: none among block, can, ell
+    painted = tmp_path / "painted.pt"
+    assert main(["fit-depth", "--checkpoint", str(fitted), "--data", str(small_bop), "--out", str(painted),
+                 "--paint-check", *LOOSE]) == 0
+    assert "no asymmetric object is a solid of revolution" in capsys.readouterr().out
+    assert objects_from_checkpoint(load_checkpoint(painted)) == objects
     # a last.pt is the training state `train --resume` reads: not overwritten by the fit
     last = raw.with_name("last.pt")
     assert main(["fit-depth", "--checkpoint", str(last), "--data", str(small_bop), "--out", str(last)]) == 2
