@@ -40,7 +40,10 @@
 # (docs/RESULTS.md, "An off-axis depth correction fitted on validation scenes"), and since Dec 21
 # evening the box refinement (`runtime/box_fit.py`: a quarter of the translation from fitting
 # the object's projected outline to the detection box's sides, its per-object scale bias fitted
-# on the same root; docs/RESULTS.md, "The box refinement").
+# on the same root; docs/RESULTS.md, "The box refinement"), and since Dec 21 night the paint
+# check (`--paint-check`, `runtime/paint_check.py`: of the dumbbell's spins about its bar, the one
+# whose paint matches the crop; kept per object where it gains on both halves of that root;
+# docs/RESULTS.md, "Near-symmetries told apart by paint").
 # int8: the default portable weights (uint8 for GEMM layers, int8 depthwise), exact on x86-64
 # with or without VNNI and on ARM; each activation's range clipped to its least rounding error
 # (MSE) on 256 calibration crops of the training split; the convolutions' weights
@@ -78,7 +81,8 @@ $P train --data data/synth --preset edge --input-size 160 --online 9600 --epochs
   --init runs/edge8/best.pt --seed 9 --ema 0.999 --time-budget 100 --out runs/edge9 ${RESUME:+--resume}
 [ -f data/synth_val/synth_info.json ] || $P synth --preset benchmark --train-images 2200 --test-images 0 \
   --seed 11 --out data/synth_val --workers 2
-$P fit-depth --checkpoint runs/edge9/best.pt --data data/synth_val --split train --out runs/edge9/best.depth.pt
+$P fit-depth --checkpoint runs/edge9/best.pt --data data/synth_val --split train --paint-check \
+  --out runs/edge9/best.depth.pt
 $P eval --checkpoint runs/edge9/best.depth.pt --data data/synth --split test --out runs/edge9/eval
 mkdir -p poselectr/assets
 cp runs/edge9/best.depth.pt poselectr/assets/edge.pt
