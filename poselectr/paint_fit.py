@@ -10,6 +10,7 @@ does worse than the network.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -38,7 +39,10 @@ def with_paint(objects: tuple, root: Path) -> tuple:
         mesh = trimesh.load(str(reader.model_path(o.obj_id)), process=False, force="mesh")
         mesh.apply_scale(0.001)  # BOP meshes are in mm
         spins = mesh_spins(mesh, continuous_only=True)
-        if len(spins) and mesh.visual.kind == "vertex":
+        if len(spins) and mesh.visual.kind != "vertex":
+            print(f"warning: {o.name} is a solid of revolution, but its mesh has no vertex colours: no paint "
+                  "check for it (texture images are not read)", file=sys.stderr)
+        elif len(spins):
             paint = np.round(paint_points(mesh), 5)
             o = replace(o, paint=tuple(map(tuple, paint.tolist())),
                         spins=tuple(tuple(s.ravel().tolist()) for s in np.round(spins, 7)))

@@ -9,8 +9,11 @@ object's painted surface points at each candidate pose (the estimate composed wi
 shape's own symmetries, `ObjectInfo.spins`) and compare their paint with the crop's pixels.
 
 The comparison is a normalised cross-correlation over the visible points and the three colour
-channels, after each side's per-channel mean is removed: invariant to the brightness and
-colour cast of the scene's light, and to the network input's normalisation. A candidate
+channels pooled, after each side's per-channel mean is removed: invariant to the light's level
+(a common gain and any per-channel offset) and to the network input's normalisation (whose
+per-channel std differs by 2%); a strong per-channel gain (a colour cast) reweights the channels
+and moves the scores a little (by 0.08-0.11 for gains of 2-4x between channels on the test's
+bar; the chosen spin did not change there). A candidate
 replaces the estimate only when it beats it by `MARGIN`, so a crop whose paint says nothing
 (too small, occluded, dark) keeps the network's rotation.
 
@@ -22,6 +25,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+
+from runtime.geometry import crop_matrix
 
 # correlation a candidate must gain over the estimate to replace it (chosen on validation
 # scenes: docs/RESULTS.md, "Near-symmetries told apart by paint")
@@ -125,11 +130,9 @@ def best_spin(crop: np.ndarray, K_crop: np.ndarray, R: np.ndarray, t: np.ndarray
 
 
 def crop_camera(K: np.ndarray, square: np.ndarray, size: int) -> np.ndarray:
-    """(3, 3) camera matrix [px] of a crop of side `size` px cut from square box (cx, cy, side)."""
-    cx, cy, side = (float(v) for v in square)
-    s = size / side
-    A = np.array([[s, 0.0, -s * (cx - 0.5 * side)], [0.0, s, -s * (cy - 0.5 * side)], [0.0, 0.0, 1.0]])
-    return A @ np.asarray(K, dtype=np.float64)
+    """(3, 3) camera matrix [px] of a crop of side `size` px cut from square box (cx, cy, side)
+    [px], the map `runtime.geometry.crop_matrix` gives the crop's warp."""
+    return np.vstack([crop_matrix(square, size), [0.0, 0.0, 1.0]]) @ np.asarray(K, dtype=np.float64)
 
 
 def resolve_batch(R: np.ndarray, t: np.ndarray, obj_ids: Sequence[int], crops: np.ndarray, K: np.ndarray,
@@ -137,7 +140,7 @@ def resolve_batch(R: np.ndarray, t: np.ndarray, obj_ids: Sequence[int], crops: n
     """`best_spin` for each row whose object carries paint and spins (`ObjectInfo`).
 
     Args:
-        R: (B, 3, 3); t: (B, 3) [m]; obj_ids: (B,); crops: (B, 3, S, S) the network's inputs.
+        R: (B, 3, 3); t: (B, 3) [m]; obj_ids: (B,); crops: (B, 3, S, S) the network's inputs, RGB.
         K: (3, 3) or (B, 3, 3) frame camera matrices [px]; squares: (B, 3) crop boxes (cx, cy, side) [px].
         objects: the model's `ObjectInfo`s.
 

@@ -109,6 +109,12 @@ def decode_outputs(
             f"{B} detections need (B, 12) outputs and (B, 3) boxes, got {outputs.shape} and "
             f"{squares.shape}"
         )
+    if crops is not None:
+        crops = np.asarray(crops)
+        S = metadata.input_size
+        if crops.shape != (B, 3, S, S):
+            raise ValueError(f"{B} detections need ({B}, 3, {S}, {S}) crops (the network's inputs), "
+                             f"got {crops.shape}")
     R = np.full((B, 3, 3), np.nan)
     t = np.full((B, 3), np.nan)
     finite = np.all(np.isfinite(outputs), axis=1)
@@ -127,8 +133,9 @@ def decode_outputs(
                                       metadata.objects, frame_size)
         if crops is not None:
             rows = np.flatnonzero(ok)
+            rgb = crops[:, ::-1] if metadata.colour.upper() == "BGR" else crops  # the paint is RGB
             R[rows], _ = resolve_batch(R[rows], t[rows], [detections[i].obj_id for i in rows],
-                                       np.asarray(crops)[rows], K, squares[rows], metadata.objects)
+                                       rgb[rows], K, squares[rows], metadata.objects)
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):

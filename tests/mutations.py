@@ -668,6 +668,22 @@ MUTANTS: list[Mutant] = [
         "which side faces the camera is decided with R t, not R^T t: the hidden side is compared",
     ),
     Mutant(
+        "paint-check-crop-camera-unscaled",
+        "runtime/paint_check.py",
+        "    return np.vstack([crop_matrix(square, size), [0.0, 0.0, 1.0]]) @ np.asarray(K, dtype=np.float64)",
+        "    return np.asarray(K, dtype=np.float64)",
+        ["tests/runtime/test_paint_check.py"],
+        "the paint is projected with the frame's camera into the crop: every point lands elsewhere",
+    ),
+    Mutant(
+        "paint-check-ignores-bgr",
+        "runtime/postprocess.py",
+        '            rgb = crops[:, ::-1] if metadata.colour.upper() == "BGR" else crops  # the paint is RGB',
+        "            rgb = crops",
+        ["tests/runtime/test_paint_check.py"],
+        "a BGR model's crops are compared with RGB paint: red read as blue",
+    ),
+    Mutant(
         "paint-check-kept-where-it-loses-on-odd-ids",
         "poselectr/paint_fit.py",
         "        if halves[0] >= MIN_GAIN and halves[1] >= 0.0:",

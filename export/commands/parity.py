@@ -74,8 +74,8 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
         if not same_depth_correction(sess.metadata.objects, objects):
             # the runtime decodes with the file's correction: a stale one would ship untested poses
-            raise PoselectrError(f"{path} carries another depth correction or box refinement than {checkpoint} "
-                                 "(`poselectr fit-depth`); re-export it from the checkpoint")
+            raise PoselectrError(f"{path} carries another depth correction, box refinement or paint check than "
+                                 f"{checkpoint} (`poselectr fit-depth`); re-export it from the checkpoint")
         if sess.metadata.crop_geometry != cfg.model.crop_geometry:
             raise PoselectrError(f"{path} {'reads' if sess.metadata.crop_geometry else 'does not read'} the crop "
                                  f"geometry and {checkpoint} {'does' if cfg.model.crop_geometry else 'does not'}; "
@@ -121,8 +121,8 @@ def target_parity(models: list[Path], data: Path, split: str, limit: int, gates,
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in meta.objects]:
             raise PoselectrError(f"{path} was exported for other objects than {models[0]}")
         if not same_depth_correction(sess.metadata.objects, meta.objects):
-            raise PoselectrError(f"{path} carries another depth correction or box refinement than {models[0]} "
-                                 "(`poselectr fit-depth`); compare files exported from one checkpoint")
+            raise PoselectrError(f"{path} carries another depth correction, box refinement or paint check than "
+                                 f"{models[0]} (`poselectr fit-depth`); compare files exported from one checkpoint")
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
                            limit=limit, targets=targets, detections=detections)
     host = platform.machine()

@@ -136,7 +136,9 @@ def run(args: argparse.Namespace) -> int:
             print("warning: the box refinement loses on held-out images of this root; refit with "
                   "--box-weight 0", file=sys.stderr)
     if args.paint_check:
-        fitted, gains = paint_fit.fit_objects(crops, in_sample, paint_fit.with_paint(fitted, args.data),
+        # decided on the poses the decoders give before it: depth-corrected and box-refined
+        decoded = box_refinement.apply(in_sample, fitted) if args.box_weight > 0 else in_sample
+        fitted, gains = paint_fit.fit_objects(crops, decoded, paint_fit.with_paint(fitted, args.data),
                                               args.batch_size)
         print("\n| object (a solid of revolution) | paint check's ADD(-S) gain, even ids [points] | odd ids | kept |")
         print("|---|---:|---:|---|")
@@ -145,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
                 g0, g1 = gains[o.name]
                 print(f"| {o.name} | {g0:+.1f} | {g1:+.1f} | {'yes' if o.spins else 'no'} |")
         if not gains:
-            print("no asymmetric object is a solid of revolution: nothing for the paint check")
+            print("no object for the paint check (an asymmetric solid of revolution with painted vertices)")
+        else:
+            print("(in sample; the held-out figure below leaves the paint check out)")
     b, h = before["mean"]["add_or_adds"], held_out["mean"]["add_or_adds"]
     change = flips(before, held_out, raw)
     lo, hi = change["change_ci95"]

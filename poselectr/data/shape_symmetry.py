@@ -38,6 +38,10 @@ def shape_spins(points: np.ndarray, continuous_only: bool = False) -> np.ndarray
     """Rotations (M, 3, 3) about the model's axes and the shape's principal axes (through the
     model's origin), and their products, that map its surface onto itself; the identity left out.
 
+    A turn about an axis that misses the model's origin would move the object's translation
+    too: such a shape (a BOP model is centred on its box, so its axis of revolution passes the
+    origin) gets none.
+
     Args:
         points: (N, 3) points spread evenly over the surface, model frame (the rotations turn
             about its origin) [any unit]; a few thousand.

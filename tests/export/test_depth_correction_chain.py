@@ -62,7 +62,7 @@ def test_the_fitted_checkpoint_carries_the_correction_and_eval_applies_it(checkp
     painted = tmp_path / "painted.pt"
     assert main(["fit-depth", "--checkpoint", str(fitted), "--data", str(small_bop), "--out", str(painted),
                  "--paint-check", *LOOSE]) == 0
-    assert "no asymmetric object is a solid of revolution" in capsys.readouterr().out
+    assert "no object for the paint check" in capsys.readouterr().out
     assert objects_from_checkpoint(load_checkpoint(painted)) == objects
     # a last.pt is the training state `train --resume` reads: not overwritten by the fit
     last = raw.with_name("last.pt")

@@ -195,3 +195,87 @@ def test_decode_outputs_runs_the_check_only_when_given_the_crops():
     assert rotation_error_deg(checked.R, R_TRUE) < 1.0
     unchecked = decode_outputs(raw, [Detection(9, None)], squares, K, meta)[0]
     assert rotation_error_deg(unchecked.R, R_est) < 1e-6
+
+
+def test_crop_camera_projects_where_the_runtime_crop_puts_a_pixel():
+    from runtime.preprocess import crop
+
+    K = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+    frame = np.zeros((480, 640), np.float32)
+    frame[300, 371] = 1.0  # a frame pixel, inside a 90-px box cut to 128 px (scale 1.42)
+    square = np.array([350.0, 280.0, 90.0])
+    out = crop(frame, square, 128)
+    row, col = np.unravel_index(np.argmax(out), out.shape)
+    Kc = pc.crop_camera(K, square, 128)
+    p = Kc @ np.linalg.solve(K, np.array([371.0, 300.0, 1.0]))
+    assert abs(p[0] / p[2] - col) <= 1.0 and abs(p[1] / p[2] - row) <= 1.0
+
+
+def _reference_agreement(crop, K, R, t, paint, tol):
+    """One pose at a time, the slow and plain way."""
+    out = []
+    size = crop.shape[-1]
+    for Rm in R:
+        cam = np.array([Rm @ p + t for p in paint[:, :3]])
+        normals = np.array([Rm @ n for n in paint[:, 3:6]])
+        uv = np.array([(K @ c)[:2] / (K @ c)[2] for c in cam])
+        ok = np.array([n @ c < 0 for n, c in zip(normals, cam)]) & np.all((uv >= 0) & (uv <= size - 1), axis=1)
+        nearest = {}
+        for i in np.flatnonzero(ok):
+            cell = tuple((uv[i] // pc.CELL_PX).astype(int))
+            nearest[cell] = min(nearest.get(cell, np.inf), cam[i, 2])
+        seen = [i for i in np.flatnonzero(ok) if cam[i, 2] <= nearest[tuple((uv[i] // pc.CELL_PX).astype(int))] + tol]
+        if len(seen) < pc.MIN_POINTS:
+            out.append(-1.0)
+            continue
+        px = np.clip(np.round(uv[seen]), 0, size - 1).astype(int)
+        o = np.array([crop[:, y, x] for x, y in px])
+        e = paint[seen, 6:9]
+        o, e = o - o.mean(axis=0), e - e.mean(axis=0)
+        out.append(float((o * e).sum() / np.sqrt((o * o).sum() * (e * e).sum())))
+    return np.array(out)
+
+
+def test_agreement_matches_a_plain_per_pose_computation():
+    rng = np.random.default_rng(3)
+    paint = painted_bar(300)
+    crop = render(paint, R_TRUE, T) + 0.1 * rng.normal(size=(3, SIZE, SIZE))
+    R = []
+    for _ in range(6):  # turns that are not their own inverse, off the image plane
+        q = rng.normal(size=4)
+        w, x, y, z = q / np.linalg.norm(q)
+        R.append(np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                           [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                           [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]))
+    R = np.array([R_TRUE, *R])
+    t = np.array([0.01, -0.02, 0.45])
+    np.testing.assert_allclose(pc.paint_agreement(crop, K_CROP, R, t, paint, 0.004),
+                               _reference_agreement(crop, K_CROP, R, t, paint, 0.004), atol=1e-9)
+
+
+def test_decode_outputs_refuses_crops_of_another_shape_and_reads_bgr_crops_as_rgb():
+    from dataclasses import replace
+
+    from runtime.metadata import ModelMetadata, ObjectInfo
+    from runtime.postprocess import Detection, decode_outputs
+
+    paint = painted_bar()
+    # red on +z, blue on -z: read in the wrong channel order, the bar looks half a turn round
+    paint[:, 6:9] = 120.0
+    paint[paint[:, 5] > 0.7, 6:9] = (220, 20, 20)
+    paint[paint[:, 5] < -0.7, 6:9] = (20, 20, 220)
+    obj = ObjectInfo(9, "bar", 0.2, False, (-0.1, -0.025, -0.025), (0.2, 0.05, 0.05),
+                     paint=tuple(map(tuple, paint.tolist())), spins=tuple(tuple(s.ravel()) for s in SPINS))
+    meta = ModelMetadata(input_size=SIZE, objects=(obj,), translation="absolute", rotation="egocentric")
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    squares = np.array([[320.0, 240.0, SIZE]])
+    R_est = R_TRUE @ rx(120)
+    raw = np.concatenate([R_est.ravel(), T])[None]
+    crop = render(paint, R_TRUE, T)[None]
+    rgb = decode_outputs(raw, [Detection(9, None)], squares, K, meta, crops=crop)[0]
+    assert rotation_error_deg(rgb.R, R_TRUE) < 1.0
+    with pytest.raises(ValueError, match=r"need \(1, 3, 160, 160\) crops"):
+        decode_outputs(raw, [Detection(9, None)], squares, K, meta, crops=crop.transpose(0, 2, 3, 1))
+    bgr = replace(meta, colour="BGR")
+    pose = decode_outputs(raw, [Detection(9, None)], squares, K, bgr, crops=crop[:, ::-1])[0]
+    assert rotation_error_deg(pose.R, R_TRUE) < 1.0
