@@ -8,12 +8,9 @@ silhouette as it is, so the crop says which spin is right only through colour: p
 object's painted surface points at each candidate pose (the estimate composed with one of the
 shape's own symmetries, `ObjectInfo.spins`) and compare their paint with the crop's pixels.
 
-The comparison is a normalised cross-correlation over the visible points and the three colour
-channels pooled, after each side's per-channel mean is removed: invariant to the light's level
-(a common gain and any per-channel offset) and to the network input's normalisation (whose
-per-channel std differs by 2%); a strong per-channel gain (a colour cast) reweights the channels
-and moves the scores a little (by 0.08-0.11 for gains of 2-4x between channels on the test's
-bar; the chosen spin did not change there). A candidate
+The comparison is a normalised cross-correlation over the visible points, per colour channel and
+averaged: invariant to any gain and offset on each channel (the light's level and colour, a
+camera's white balance) and to the network input's normalisation. A candidate
 replaces the estimate only when it beats it by `MARGIN`, so a crop whose paint says nothing
 (too small, occluded, dark) keeps the network's rotation.
 
@@ -35,6 +32,9 @@ MARGIN = 0.05
 # z-buffer: a mug's far wall behind its near one, a ring's far side behind its near side)
 CELL_PX = 4
 MIN_POINTS = 30
+# points seen this obliquely or more (cos of the angle between normal and view ray under this)
+# are left out: near the silhouette a pixel mixes the object's paint with what lies behind
+FACING_COS = 0.4
 
 
 def visible_points(z: np.ndarray, facing: np.ndarray, uv: np.ndarray, size: int,
@@ -87,25 +87,27 @@ def paint_agreement(crop: np.ndarray, K_crop: np.ndarray, R: np.ndarray, t: np.n
     size = crop.shape[-1]
     M, N = len(R), len(paint)
     points, normals, colours = paint[:, :3], paint[:, 3:6], paint[:, 6:9]
-    uvw = (_rotated(points, R) + t).reshape(-1, 3) @ K_crop.T
+    cam = _rotated(points, R) + t
+    uvw = cam.reshape(-1, 3) @ K_crop.T
     z = uvw[:, 2].reshape(M, N)  # K's last row is (0, 0, 1)
     uv = (uvw[:, :2] / np.where(np.abs(uvw[:, 2:]) > 1e-9, uvw[:, 2:], 1e-9)).reshape(M, N, 2)
-    # (R n) . (R p + t) = n . p + n . (R^T t): which normals face the camera, as one product
-    facing = (normals * points).sum(axis=1) + (np.swapaxes(R, 1, 2) @ t) @ normals.T < 0.0
+    # (R n) . (R p + t) = n . p + n . (R^T t): the normals' projection on the ray, as one product
+    along_ray = (normals * points).sum(axis=1) + (np.swapaxes(R, 1, 2) @ t) @ normals.T
+    facing = along_ray < -FACING_COS * np.linalg.norm(cam, axis=2)
     seen = visible_points(z, facing, uv, size, depth_tolerance)
     count = seen.sum(axis=1)
     px = np.clip(np.round(uv), 0, size - 1).astype(np.int64)
     w = seen.astype(np.float64)
     observed = crop[:, px[..., 1], px[..., 0]].transpose(1, 2, 0).astype(np.float64) * w[..., None]  # (M, N, 3)
-    # the correlation from sums over the seen points, each side's per-channel mean removed
-    n = np.maximum(count, 1)[:, None]
+    # per channel, from sums over the seen points, each side's mean removed: a gain or offset
+    # on any channel (the light's colour, a white balance) leaves it as it is
+    n = np.maximum(count, 1)[:, None].astype(np.float64)
     sum_o, sum_e = observed.sum(axis=1), w @ colours  # (M, 3)
-    cov = observed.reshape(M, -1) @ colours.reshape(-1) - (sum_o * sum_e).sum(axis=1) / n[:, 0]
-    var_o = (observed * observed).sum(axis=(1, 2)) - (sum_o * sum_o).sum(axis=1) / n[:, 0]
-    var_e = w @ (colours * colours).sum(axis=1) - (sum_e * sum_e).sum(axis=1) / n[:, 0]
-    denom = np.sqrt(np.maximum(var_o, 0.0) * np.maximum(var_e, 0.0))
-    out = np.where(denom > 1e-12, cov / np.maximum(denom, 1e-12), -1.0)
-    return np.where(count >= MIN_POINTS, out, -1.0)
+    cov = np.einsum("mnc,nc->mc", observed, colours) - sum_o * sum_e / n
+    var_o = (observed * observed).sum(axis=1) - sum_o * sum_o / n
+    var_e = w @ (colours * colours) - sum_e * sum_e / n
+    r = cov / np.sqrt(np.maximum(var_o, 0.0) * np.maximum(var_e, 0.0) + 1e-12)
+    return np.where(count >= MIN_POINTS, r.mean(axis=1), -1.0)
 
 
 def best_spin(crop: np.ndarray, K_crop: np.ndarray, R: np.ndarray, t: np.ndarray, paint: np.ndarray,

@@ -654,8 +654,8 @@ MUTANTS: list[Mutant] = [
     Mutant(
         "paint-check-light-sensitive",
         "runtime/paint_check.py",
-        "    cov = observed.reshape(M, -1) @ colours.reshape(-1) - (sum_o * sum_e).sum(axis=1) / n[:, 0]",
-        "    cov = observed.reshape(M, -1) @ colours.reshape(-1)",
+        '    cov = np.einsum("mnc,nc->mc", observed, colours) - sum_o * sum_e / n',
+        '    cov = np.einsum("mnc,nc->mc", observed, colours)',
         ["tests/runtime/test_paint_check.py"],
         "the scene's brightness and colour cast enter the paint comparison",
     ),
@@ -682,6 +682,24 @@ MUTANTS: list[Mutant] = [
         "            rgb = crops",
         ["tests/runtime/test_paint_check.py"],
         "a BGR model's crops are compared with RGB paint: red read as blue",
+    ),
+    Mutant(
+        "paint-check-pooled-channels",
+        "runtime/paint_check.py",
+        "    return np.where(count >= MIN_POINTS, r.mean(axis=1), -1.0)",
+        "    r = cov.sum(axis=1) / np.sqrt(np.maximum(var_o.sum(axis=1), 0.0)\n"
+        "                                  * np.maximum(var_e.sum(axis=1), 0.0) + 1e-12)\n"
+        "    return np.where(count >= MIN_POINTS, r, -1.0)",
+        ["tests/runtime/test_paint_check.py"],
+        "the channels pooled: a camera's white balance reweights them and moves the choice",
+    ),
+    Mutant(
+        "paint-check-takes-grazing-points",
+        "runtime/paint_check.py",
+        "FACING_COS = 0.4",
+        "FACING_COS = 0.0",
+        ["tests/runtime/test_paint_check.py"],
+        "points seen edge-on, whose pixels mix paint and background, are compared",
     ),
     Mutant(
         "paint-check-kept-where-it-loses-on-odd-ids",

@@ -46,7 +46,7 @@ def render(paint: np.ndarray, R: np.ndarray, t: np.ndarray, background: float = 
 
 
 SPINS = np.array([rx(d) for d in range(15, 360, 15)])
-R_TRUE = np.array([[np.cos(0.4), 0, np.sin(0.4)], [0, 1, 0], [-np.sin(0.4), 0, np.cos(0.4)]]) @ rx(30)
+R_TRUE = np.array([[np.cos(0.4), 0, np.sin(0.4)], [0, 1, 0], [-np.sin(0.4), 0, np.cos(0.4)]]) @ rx(210)
 # the bar across the view (model x near camera x), turned 23 deg out of the image plane
 T = np.array([0.0, 0.0, 0.5])
 
@@ -145,11 +145,12 @@ def test_resolve_batch_checks_only_objects_with_spins_and_finite_rows():
 def test_agreement_ignores_the_light_level_and_colour_cast():
     paint = painted_bar()
     crop = render(paint, R_TRUE, T)
-    cast = crop * np.array([0.6, 0.8, 0.7])[:, None, None] + np.array([0.9, -0.4, 0.3])[:, None, None]
+    # a strong cast: the channels' gains 4x apart, and offsets
+    cast = crop * np.array([1.0, 0.5, 0.25])[:, None, None] + np.array([0.9, -0.4, 0.3])[:, None, None]
     poses = np.array([R_TRUE, R_TRUE @ rx(90), R_TRUE @ rx(200)])
     a = pc.paint_agreement(crop, K_CROP, poses, T, paint, 0.004)
     b = pc.paint_agreement(cast, K_CROP, poses, T, paint, 0.004)
-    np.testing.assert_allclose(a, b, atol=0.05)
+    np.testing.assert_allclose(a, b, atol=1e-5)  # a channel with flat paint correlates 0 +- rounding
     assert a[0] > a[1] + 0.1 and a[0] > a[2] + 0.1
 
 
@@ -219,7 +220,8 @@ def _reference_agreement(crop, K, R, t, paint, tol):
         cam = np.array([Rm @ p + t for p in paint[:, :3]])
         normals = np.array([Rm @ n for n in paint[:, 3:6]])
         uv = np.array([(K @ c)[:2] / (K @ c)[2] for c in cam])
-        ok = np.array([n @ c < 0 for n, c in zip(normals, cam)]) & np.all((uv >= 0) & (uv <= size - 1), axis=1)
+        ok = np.array([n @ c / np.linalg.norm(c) < -pc.FACING_COS for n, c in zip(normals, cam)])
+        ok &= np.all((uv >= 0) & (uv <= size - 1), axis=1)
         nearest = {}
         for i in np.flatnonzero(ok):
             cell = tuple((uv[i] // pc.CELL_PX).astype(int))
@@ -232,7 +234,8 @@ def _reference_agreement(crop, K, R, t, paint, tol):
         o = np.array([crop[:, y, x] for x, y in px])
         e = paint[seen, 6:9]
         o, e = o - o.mean(axis=0), e - e.mean(axis=0)
-        out.append(float((o * e).sum() / np.sqrt((o * o).sum() * (e * e).sum())))
+        out.append(float(np.mean([o[:, c] @ e[:, c] / np.sqrt((o[:, c] @ o[:, c]) * (e[:, c] @ e[:, c]) + 1e-12)
+                                  for c in range(3)])))
     return np.array(out)
 
 
@@ -250,7 +253,7 @@ def test_agreement_matches_a_plain_per_pose_computation():
     R = np.array([R_TRUE, *R])
     t = np.array([0.01, -0.02, 0.45])
     np.testing.assert_allclose(pc.paint_agreement(crop, K_CROP, R, t, paint, 0.004),
-                               _reference_agreement(crop, K_CROP, R, t, paint, 0.004), atol=1e-9)
+                               _reference_agreement(crop, K_CROP, R, t, paint, 0.004), atol=1e-5)
 
 
 def test_decode_outputs_refuses_crops_of_another_shape_and_reads_bgr_crops_as_rgb():
@@ -279,3 +282,18 @@ def test_decode_outputs_refuses_crops_of_another_shape_and_reads_bgr_crops_as_rg
     bgr = replace(meta, colour="BGR")
     pose = decode_outputs(raw, [Detection(9, None)], squares, K, bgr, crops=crop[:, ::-1])[0]
     assert rotation_error_deg(pose.R, R_TRUE) < 1.0
+
+
+def test_grazing_points_are_left_out():
+    # points facing the camera at 70 deg from the ray (cos 0.34): near the silhouette a pixel
+    # mixes the paint with the background, so they do not count; at 45 deg they do
+    n = pc.MIN_POINTS
+    paint = np.zeros((n, 9))
+    paint[:, 0] = np.linspace(-0.02, 0.02, n)
+    paint[:, 7] = np.linspace(0.0, 255.0, n)
+    crop = np.random.default_rng(0).random((3, SIZE, SIZE))
+    t = np.array([0.0, 0.0, 0.5])
+    for deg, seen in ((70.0, False), (45.0, True)):
+        paint[:, 3:6] = [0.0, np.sin(np.deg2rad(deg)), -np.cos(np.deg2rad(deg))]
+        score = pc.paint_agreement(crop, K_CROP, np.eye(3)[None], t, paint, 0.004)[0]
+        assert bool(score > -1.0) is seen, deg
