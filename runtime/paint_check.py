@@ -137,6 +137,21 @@ def crop_camera(K: np.ndarray, square: np.ndarray, size: int) -> np.ndarray:
     return np.vstack([crop_matrix(square, size), [0.0, 0.0, 1.0]]) @ np.asarray(K, dtype=np.float64)
 
 
+_ARRAYS: dict[int, tuple] = {}
+
+
+def _arrays(o) -> tuple[np.ndarray, np.ndarray]:
+    """(paint (N, 9), spins (M, 3, 3)) of an `ObjectInfo` as arrays, converted once per object (the
+    metadata's tuples take 0.4 ms to convert, per frame otherwise)."""
+    hit = _ARRAYS.get(id(o))
+    if hit is None or hit[0] is not o:  # the ObjectInfo is kept in the entry, so its id stays its own
+        if len(_ARRAYS) > 256:
+            _ARRAYS.clear()
+        hit = _ARRAYS[id(o)] = (o, np.asarray(o.paint, dtype=np.float64),
+                                np.asarray(o.spins, dtype=np.float64).reshape(-1, 3, 3))
+    return hit[1], hit[2]
+
+
 def resolve_batch(R: np.ndarray, t: np.ndarray, obj_ids: Sequence[int], crops: np.ndarray, K: np.ndarray,
                   squares: np.ndarray, objects: Sequence) -> tuple[np.ndarray, np.ndarray]:
     """`best_spin` for each row whose object carries paint and spins (`ObjectInfo`).
@@ -149,9 +164,9 @@ def resolve_batch(R: np.ndarray, t: np.ndarray, obj_ids: Sequence[int], crops: n
     Returns:
         ((B, 3, 3) rotations, (B,) chosen spin index per row, -1 where the estimate was kept).
     """
-    by_id = {o.obj_id: (np.asarray(o.paint, dtype=np.float64), np.asarray(o.spins, dtype=np.float64).reshape(-1, 3, 3),
-                        0.02 * o.diameter)
-             for o in objects if o.spins and o.paint}
+    wanted = {int(i) for i in obj_ids}
+    by_id = {o.obj_id: (*_arrays(o), 0.02 * o.diameter) for o in objects
+             if o.spins and o.paint and o.obj_id in wanted}
     R = np.array(R, dtype=np.float64, copy=True)
     chosen = np.full(len(R), -1, dtype=np.int64)
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(R), 3, 3))
