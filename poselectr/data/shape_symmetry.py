@@ -28,12 +28,6 @@ def paint_points(mesh, n: int = PAINT_POINTS, seed: int = 0) -> np.ndarray:
     return np.concatenate([points, mesh.face_normals[faces], rgb], axis=1)
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = axis / np.linalg.norm(axis)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
 def shape_spins(points: np.ndarray, continuous_only: bool = False) -> np.ndarray:
     """Rotations (M, 3, 3) about the model's axes and the shape's principal axes (through the
     model's origin), and their products, that map its surface onto itself; the identity left out.
@@ -48,6 +42,8 @@ def shape_spins(points: np.ndarray, continuous_only: bool = False) -> np.ndarray
     """
     from scipy.spatial import cKDTree
 
+    from poselectr.symmetry import axis_angle_matrix
+
     tree = cKDTree(points)
     spacing = np.percentile(tree.query(points, k=2)[0][:, 1], 98)
     centred = points - points.mean(axis=0)
@@ -58,7 +54,7 @@ def shape_spins(points: np.ndarray, continuous_only: bool = False) -> np.ndarray
             axes.append(a)
     generators = []
     for a in axes:
-        turns = [_axis_angle(a, np.deg2rad(deg)) for deg in np.arange(SPIN_STEP_DEG, 360.0, SPIN_STEP_DEG)]
+        turns = [axis_angle_matrix(a, np.deg2rad(deg)) for deg in np.arange(SPIN_STEP_DEG, 360.0, SPIN_STEP_DEG)]
         own = [S for S in turns if np.percentile(tree.query(points @ S.T)[0], 98) < SHAPE_TOLERANCE * spacing]
         if not continuous_only or len(own) == len(turns):
             generators.extend(own)
