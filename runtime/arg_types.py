@@ -13,6 +13,16 @@ import math
 # `runtime.tracking.TrackerConfig.size`'s choices, here so the CLIs offer them without importing
 # numpy at startup; the first is the default.
 TRACK_SIZES = ("depth", "pose")
+# `runtime.test_time_crops.CHOICES`, for the same reason: one crop per box, or five
+TEST_TIME_CROPS = (1, 5)
+
+
+def add_test_time_crops(parser: argparse.ArgumentParser) -> None:
+    """`--test-time-crops N` for the commands that decode poses (run, demo, eval)."""
+    parser.add_argument("--test-time-crops", type=int, choices=TEST_TIME_CROPS, default=1, metavar="N",
+                        help=f"crops per box whose poses are averaged: 1 (default) or {TEST_TIME_CROPS[-1]} "
+                             "(the box shifted along its diagonals: about 2 points more ADD(-S) "
+                             f"for {TEST_TIME_CROPS[-1]}x the inference; docs/RESULTS.md)")
 
 
 def _integer(text: str) -> int:

@@ -15,6 +15,7 @@ from runtime.postprocess import Detection, Pose, decode_outputs
 from runtime.preprocess import Preprocessor
 from runtime.session import PoseSession
 from runtime.sources import Frame
+from runtime.test_time_crops import check_count
 
 STAGES = ("capture", "preprocess", "inference", "postprocess")
 
@@ -90,6 +91,8 @@ class PosePipeline:
         intrinsics: the camera; scaled to each frame's size (same aspect ratio). When None,
             each frame must carry its own K (synthetic sources) and is not undistorted.
         undistort: undistort each crop (and `last_image`); skip for already rectified images.
+        test_time_crops: crops per box whose poses are averaged (`runtime.test_time_crops`):
+            1 (the default) or 5, for more accuracy at 5x the inference.
 
     Attributes:
         stats: running timings.
@@ -108,7 +111,9 @@ class PosePipeline:
         session: PoseSession,
         intrinsics: CameraIntrinsics | None = None,
         undistort: bool = True,
+        test_time_crops: int = 1,
     ) -> None:
+        self.test_time_crops = check_count(test_time_crops)
         self.session = session
         self.metadata = session.metadata
         self.intrinsics = intrinsics
@@ -182,18 +187,20 @@ class PosePipeline:
             whole = [d.box is None for d in dets]
             if any(whole) and not all(whole):
                 raise PoselectrError("mix of whole-frame and boxed detections in one frame")
+            n = self.test_time_crops
             batch, squares = self.preprocessor.crop_boxes(
-                prepared, None if whole[0] else [d.box for d in dets]
+                prepared, None if whole[0] else [d.box for d in dets], n
             )
-            if whole[0] and len(dets) > 1:
-                batch = np.repeat(batch, len(dets), axis=0)
-                squares = np.repeat(squares, len(dets), axis=0)
-            index = np.array([self.metadata.object_index(int(d.obj_id)) for d in dets], np.int64)
+            if whole[0] and len(dets) > 1:  # one frame's crops for each detection
+                batch = np.tile(batch, (len(dets), 1, 1, 1))
+                squares = np.tile(squares, (len(dets), 1))
+            index = np.repeat([self.metadata.object_index(int(d.obj_id)) for d in dets], n).astype(np.int64)
         t1 = time.perf_counter()
         outputs = (self.session.infer(batch, index, crop_geometry(K, squares) if self.metadata.crop_geometry else None)
                    if dets else np.zeros((0, 12), np.float32))
         t2 = time.perf_counter()
-        poses = decode_outputs(outputs, dets, squares, K, self.metadata, (w, h), batch) if dets else []
+        poses = (decode_outputs(outputs, dets, squares, K, self.metadata, (w, h), batch, self.test_time_crops)
+                 if dets else [])
         t3 = time.perf_counter()
         self.last_timings = StageTimings(
             capture=capture_ms,
@@ -201,7 +208,7 @@ class PosePipeline:
             inference=(t2 - t1) * 1e3,
             postprocess=(t3 - t2) * 1e3,
         )
-        self.stats.add(self.last_timings, len(dets))
+        self.stats.add(self.last_timings, len(dets) * self.test_time_crops)  # the crops the network ran
         self._frame, self._undistorted = prepared, None
         self.last_K, self.last_size = K, (w, h)
         return poses

@@ -17,6 +17,7 @@ from runtime.box_fit import refine_batch
 from runtime.geometry import decode_pose
 from runtime.metadata import ModelMetadata, depth_coefficients
 from runtime.paint_check import resolve_batch
+from runtime.test_time_crops import check_count, combine_poses
 
 
 class Detection(NamedTuple):
@@ -75,6 +76,21 @@ class Pose:
         }
 
 
+def _reason(finite: bool, degenerate: bool, t: np.ndarray) -> str:
+    """Why a decoded row is not a pose; empty when it is."""
+    if not finite:
+        return "model output contains NaN or inf"
+    if degenerate:
+        return "model output rotation is all zeros"
+    if not np.all(np.isfinite(t)):
+        xyz = ", ".join(f"{v:.4g}" for v in t)
+        return f"decoded translation ({xyz}) m overflows: the model output is out of range"
+    if not t[2] > 0:
+        xyz = ", ".join(f"{v:.4g}" for v in t)
+        return f"decoded translation ({xyz}) m is not in front of the camera"
+    return ""
+
+
 def decode_outputs(
     outputs: np.ndarray,
     detections: Sequence[Detection],
@@ -83,74 +99,81 @@ def decode_outputs(
     metadata: ModelMetadata,
     frame_size: tuple[int, int] | None = None,
     crops: np.ndarray | None = None,
+    crops_per_detection: int = 1,
 ) -> list[Pose]:
     """Turn a batch of network outputs into poses.
 
     Args:
-        outputs: (B, 12) raw network outputs.
+        outputs: (B * N, 12) raw network outputs (N = `crops_per_detection`).
         detections: the B detections the crops came from.
-        squares: (B, 3) square crop boxes (cx, cy, side) [px].
+        squares: (B * N, 3) square crop boxes (cx, cy, side) [px].
         K: (3, 3) camera matrix [px] of the (undistorted) frame.
         metadata: the model's metadata (translation mode, object names, depth corrections,
             box refinements).
         frame_size: (W, H) [px] of the frame, so the box refinement leaves out box sides on
             its edge; None: no edge check.
-        crops: (B, 3, S, S) the network's inputs, for the paint check of the objects that carry
-            one (`runtime.paint_check`); None: no paint check.
+        crops: (B * N, 3, S, S) the network's inputs, for the paint check of the objects that
+            carry one (`runtime.paint_check`); None: no paint check.
+        crops_per_detection: N, the test-time crops of each detection (`runtime.test_time_crops`:
+            rows b * N .. b * N + N - 1, the nominal crop first); their poses are averaged
+            before the box refinement and the paint check, which read the nominal crop.
 
     Returns:
-        B poses in input order; rows that cannot be poses are flagged ``valid=False``.
+        B poses in input order; rows that cannot be poses are flagged ``valid=False`` (with
+        several crops, a detection none of whose crops gave a pose, with its nominal crop's
+        reason).
     """
+    n = check_count(crops_per_detection)
     outputs = np.asarray(outputs, dtype=np.float64)
     squares = np.asarray(squares, dtype=np.float64).reshape(-1, 3)
     B = len(detections)
-    if outputs.shape != (B, 12) or squares.shape != (B, 3):
+    rows = B * n
+    if outputs.shape != (rows, 12) or squares.shape != (rows, 3):
+        what = f"{B} detections" + (f" x {n} crops" if n > 1 else "")
         raise ValueError(
-            f"{B} detections need (B, 12) outputs and (B, 3) boxes, got {outputs.shape} and "
+            f"{what} need ({rows}, 12) outputs and ({rows}, 3) boxes, got {outputs.shape} and "
             f"{squares.shape}"
         )
     if crops is not None:
         crops = np.asarray(crops)
         S = metadata.input_size
-        if crops.shape != (B, 3, S, S):
-            raise ValueError(f"{B} detections need ({B}, 3, {S}, {S}) crops (the network's inputs), "
+        if crops.shape != (rows, 3, S, S):
+            raise ValueError(f"{B} detections need ({rows}, 3, {S}, {S}) crops (the network's inputs), "
                              f"got {crops.shape}")
-    R = np.full((B, 3, 3), np.nan)
-    t = np.full((B, 3), np.nan)
+    R = np.full((rows, 3, 3), np.nan)
+    t = np.full((rows, 3), np.nan)
     finite = np.all(np.isfinite(outputs), axis=1)
     # a rotation block of zeros has no nearest rotation (SVD picks an arbitrary one)
     degenerate = finite & (np.linalg.norm(outputs[:, :9], axis=1) < 1e-12)
     ok = finite & ~degenerate
     if ok.any():
-        ids = [d.obj_id for d, k in zip(detections, ok) if k]
+        ids = np.repeat([d.obj_id for d in detections], n)[ok]
         R[ok], t[ok] = decode_pose(outputs[ok], K, squares[ok], metadata.translation,
                                    metadata.rotation, depth_coefficients(metadata.objects, ids))
+    nominal = np.arange(B) * n
+    reasons = [_reason(finite[i], degenerate[i], t[i]) for i in nominal]
+    if n > 1:
+        R, t = combine_poses(R, t, n)
+        reasons = ["" if np.all(np.isfinite(t[b])) else r for b, r in enumerate(reasons)]
+    squares, outputs = squares[nominal], outputs[nominal]
+    crops = None if crops is None else crops[nominal]
+    ok = np.array([not r for r in reasons], bool)
+    if ok.any():
         boxed = np.array([d.box is not None and not d.tracked for d in detections]) & ok
         if boxed.any():
-            rows = np.flatnonzero(boxed)
-            t[rows], _ = refine_batch(R[rows], t[rows], [detections[i].obj_id for i in rows], K,
-                                      np.array([detections[i].box for i in rows], np.float64),
-                                      metadata.objects, frame_size)
+            rows_ = np.flatnonzero(boxed)
+            t[rows_], _ = refine_batch(R[rows_], t[rows_], [detections[i].obj_id for i in rows_], K,
+                                       np.array([detections[i].box for i in rows_], np.float64),
+                                       metadata.objects, frame_size)
         if crops is not None:
-            rows = np.flatnonzero(ok)
+            rows_ = np.flatnonzero(ok)
             rgb = crops[:, ::-1] if metadata.colour.upper() == "BGR" else crops  # the paint is RGB
-            R[rows], _ = resolve_batch(R[rows], t[rows], [detections[i].obj_id for i in rows],
-                                       rgb[rows], K, squares[rows], metadata.objects)
+            R[rows_], _ = resolve_batch(R[rows_], t[rows_], [detections[i].obj_id for i in rows_],
+                                        rgb[rows_], K, squares[rows_], metadata.objects)
     names = {o.obj_id: o.name for o in metadata.objects}
     poses = []
     for i, det in enumerate(detections):
-        reason = ""
-        if not finite[i]:
-            reason = "model output contains NaN or inf"
-        elif degenerate[i]:
-            reason = "model output rotation is all zeros"
-        elif not np.all(np.isfinite(t[i])):
-            xyz = ", ".join(f"{v:.4g}" for v in t[i])
-            reason = f"decoded translation ({xyz}) m overflows: the model output is out of range"
-        elif not t[i, 2] > 0:
-            xyz = ", ".join(f"{v:.4g}" for v in t[i])
-            reason = f"decoded translation ({xyz}) m is not in front of the camera"
-        valid = not reason
+        valid = not reasons[i]
         poses.append(
             Pose(
                 obj_id=int(det.obj_id),
@@ -161,7 +184,7 @@ def decode_outputs(
                 crop=tuple(float(v) for v in squares[i]),
                 score=float(det.score),
                 valid=valid,
-                reason=reason,
+                reason=reasons[i],
                 raw=outputs[i].copy(),
             )
         )

@@ -27,6 +27,7 @@ from runtime.errors import PoselectrError
 from runtime.geometry import crop_matrix, square_box
 from runtime.intrinsics import CameraIntrinsics
 from runtime.metadata import ModelMetadata
+from runtime.test_time_crops import shifted_squares
 
 log = logging.getLogger(__name__)
 
@@ -275,7 +276,7 @@ class Preprocessor:
         return self.undistorter(image) if self.undistorter is not None else image
 
     def crop_boxes(
-        self, image: np.ndarray, boxes: Sequence[Box] | None
+        self, image: np.ndarray, boxes: Sequence[Box] | None, crops_per_box: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
         """Crop and normalize boxes of a prepared frame.
 
@@ -284,10 +285,12 @@ class Preprocessor:
                 undistorted here).
             boxes: (x, y, w, h) [px] boxes in the undistorted frame; None for one crop of the
                 whole frame (the square around it, no crop_scale margin).
+            crops_per_box: N test-time crops of each box (`runtime.test_time_crops`), the
+                nominal square first.
 
         Returns:
-            batch: (B, 3, S, S) float32 network input.
-            squares: (B, 3) square crop boxes (cx, cy, side) [px] for decoding.
+            batch: (B * N, 3, S, S) float32 network input.
+            squares: (B * N, 3) square crop boxes (cx, cy, side) [px] for decoding.
         """
         h, w = image.shape[:2]
         if boxes is None:
@@ -295,12 +298,15 @@ class Preprocessor:
         else:
             scale = self.metadata.crop_scale
             squares = [square_box(*check_box(b, w, h), scale) for b in boxes]
+        squares = np.array(squares, dtype=np.float64).reshape(-1, 3)
+        if crops_per_box != 1:
+            squares = shifted_squares(squares, crops_per_box)
         S = self.size
         crops = np.empty((len(squares), S, S, 3), dtype=np.uint8)
         take = self.undistorter.crop if self.undistorter is not None else crop
         for i, sq in enumerate(squares):
             crops[i] = take(image, sq, S)
-        return self.normalize(crops), np.array(squares, dtype=np.float64).reshape(-1, 3)
+        return self.normalize(crops), squares
 
     def __call__(
         self, image: np.ndarray, boxes: Sequence[Box] | None = None

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from runtime.arg_types import TRACK_SIZES, positive_seconds
+from runtime.arg_types import TRACK_SIZES, add_test_time_crops, positive_seconds
 
 HELP = "run an exported .onnx model on a camera, video, image folder or stream"
 
@@ -72,6 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="onnxruntime graph optimization level",
     )
     parser.add_argument("--no-undistort", action="store_true", help="frames are already rectified")
+    add_test_time_crops(parser)
     parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
     parser.add_argument("--json-out", metavar="FILE", help="write one JSON line per frame ('-': stdout)")
     parser.add_argument(
@@ -278,7 +279,8 @@ def run(args: argparse.Namespace) -> int:
                 if args.intrinsics and intrinsics is None:
                     h, w = frame.image.shape[:2]
                     intrinsics = CameraIntrinsics.load(args.intrinsics, image_size=(w, h))
-                pipeline = PosePipeline(session, intrinsics, undistort=not args.no_undistort)
+                pipeline = PosePipeline(session, intrinsics, undistort=not args.no_undistort,
+                                        test_time_crops=args.test_time_crops)
             boxes = schedule.for_frame(frame.index) if schedule is not None else None
             try:
                 if tracker is not None:

@@ -28,6 +28,8 @@ def test_types_keep_the_good_values_and_refuse_the_bad(kind, good, bad):
     (["eval", "--checkpoint", "x.pt", "--data", "d", "--batch-size", "0"], "--batch-size"),
     (["parity", "--checkpoint", "x.pt", "--data", "d", "--threads", "-2"], "--threads"),
     (["run", "--model", "m.onnx", "--source", "0", "--read-timeout", "inf"], "--read-timeout"),
+    (["run", "--model", "m.onnx", "--source", "0", "--test-time-crops", "4"], "--test-time-crops"),
+    (["eval", "--checkpoint", "x.pt", "--data", "d", "--test-time-crops", "0"], "--test-time-crops"),
 ])
 def test_bad_numbers_are_refused_when_parsed(argv, flag, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -44,6 +46,12 @@ def test_parity_out_must_be_a_file_prefix_not_a_folder(out, tmp_path, monkeypatc
     assert main(["parity", "--checkpoint", "x.pt", "--data", "d", "--out", out]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: --out {out} is a folder; it takes a file prefix")
+
+
+def test_emulated_target_parity_refuses_test_time_crops(tmp_path, capsys):
+    assert main(["parity", "--target", "aarch64", "--int8", "m.onnx", "--data", "d", "--test-time-crops", "5",
+                 "--out", str(tmp_path / "p")]) == 2
+    assert "--test-time-crops is for host parity" in capsys.readouterr().err
 
 
 def test_a_missing_optional_dependency_names_its_extra(monkeypatch, capsys):

@@ -1,0 +1,74 @@
+"""Test-time crops: several crops of one detection, their poses averaged into one.
+
+Where a box happens to cut, and at which sub-cell phase of the feature grid the object sits,
+moves the network's estimate a little; crops shifted by a few percent of the box see the same
+object at other phases, and their mean pose is better than any one of them (the edge model:
++2.4 points of ADD(-S) 0.1d on validation crops for 5 crops, docs/RESULTS.md). It costs one
+inference per crop, so it is an option (`--test-time-crops N`), not the default.
+
+The crops of detection b are rows b * N .. b * N + N - 1 of a batch, the nominal square first,
+so the decoders can take the nominal crop's square and image for what follows the average (the
+box refinement, the paint check).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.arg_types import TEST_TIME_CROPS
+from runtime.errors import PoselectrError
+from runtime.geometry import project_to_so3
+
+# (x, y) shift of the square's centre [fraction of its side]: the nominal crop and the four
+# diagonals, a pattern fixed before it was scored (benchmarks/test_time_crops.py)
+SHIFTS: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.06, 0.06), (-0.06, -0.06), (0.06, -0.06), (-0.06, 0.06))
+CHOICES = TEST_TIME_CROPS
+assert CHOICES == (1, len(SHIFTS))
+
+
+def check_count(n: int) -> int:
+    """`n` if it is a number of test-time crops the decoders support; a `PoselectrError` naming
+    the choices otherwise."""
+    if n not in CHOICES:
+        raise PoselectrError(f"--test-time-crops must be one of {', '.join(map(str, CHOICES))}, got {n}")
+    return n
+
+
+def shifted_squares(squares: np.ndarray, n: int) -> np.ndarray:
+    """(B * n, 3) square boxes (cx, cy, side) [px]: each of `squares` (B, 3) followed by its
+    first n - 1 shifted copies (`SHIFTS`)."""
+    squares = np.asarray(squares, np.float64).reshape(-1, 3)
+    shifts = np.asarray(SHIFTS[:check_count(n)], np.float64)  # (n, 2)
+    out = np.repeat(squares[:, None, :], n, axis=1)  # (B, n, 3)
+    out[..., :2] += shifts[None] * squares[:, None, 2:3]
+    return out.reshape(-1, 3)
+
+
+def combine_poses(R: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean poses of groups of n consecutive rows.
+
+    Rotations: the chordal mean (the rotation nearest the sum of the matrices); translations:
+    the mean ray (x/z, y/z) at the geometric-mean depth, so a far outlier weighs no more than a
+    near one. Rows that are not poses (NaN, or behind the camera) are left out of their group; a
+    group with none gives NaN.
+
+    Args:
+        R: (B * n, 3, 3) rotations; t: (B * n, 3) translations [m].
+
+    Returns:
+        (B, 3, 3) rotations and (B, 3) translations [m].
+    """
+    R = np.asarray(R, np.float64).reshape(-1, n, 3, 3)
+    t = np.asarray(t, np.float64).reshape(-1, n, 3)
+    ok = np.all(np.isfinite(R), axis=(2, 3)) & np.all(np.isfinite(t), axis=2)
+    with np.errstate(invalid="ignore"):
+        ok &= t[..., 2] > 0
+    B = len(R)
+    R_out, t_out = np.full((B, 3, 3), np.nan), np.full((B, 3), np.nan)
+    for b in np.flatnonzero(ok.any(axis=1)):
+        Rs, ts = R[b, ok[b]], t[b, ok[b]]
+        R_out[b] = project_to_so3(Rs.sum(axis=0))
+        z = np.exp(np.log(ts[:, 2]).mean())
+        ray = (ts[:, :2] / ts[:, 2:3]).mean(axis=0)
+        t_out[b] = (ray[0] * z, ray[1] * z, z)
+    return R_out, t_out

@@ -1,0 +1,123 @@
+"""Test-time crops: shifted squares, the averaged pose, and the decoders and pipeline using them."""
+
+import numpy as np
+import pytest
+
+from runtime.errors import PoselectrError
+from runtime.geometry import decode_translation
+from runtime.pipeline import PosePipeline
+from runtime.postprocess import Detection, decode_outputs
+from runtime.session import PoseSession
+from runtime.sources import Frame
+from runtime.test_time_crops import SHIFTS, check_count, combine_poses, shifted_squares
+
+K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def _turn_z(deg: float) -> np.ndarray:
+    c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_shifted_squares_follow_each_square_nominal_first():
+    squares = np.array([[100.0, 80.0, 50.0], [300.0, 200.0, 120.0]])
+    out = shifted_squares(squares, 5)
+    assert out.shape == (10, 3)
+    for b, sq in enumerate(squares):
+        group = out[b * 5:(b + 1) * 5]
+        np.testing.assert_allclose(group[0], sq)  # the nominal crop first
+        np.testing.assert_allclose(group[:, 2], sq[2])  # same side
+        np.testing.assert_allclose(group[:, :2] - sq[:2], np.array(SHIFTS) * sq[2])
+    np.testing.assert_allclose(shifted_squares(squares, 1), squares)
+    with pytest.raises(PoselectrError, match="--test-time-crops must be one of 1, 5"):
+        check_count(3)
+
+
+def test_the_mean_pose_is_the_chordal_mean_and_the_mean_ray_at_the_geometric_depth():
+    R = np.stack([_turn_z(10), _turn_z(-10), _turn_z(30), _turn_z(-30), np.eye(3)])
+    t = np.array([[0.1, 0.0, 0.5], [0.1, 0.0, 2.0], [0.0, 0.2, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    Rm, tm = combine_poses(R, t, 5)
+    np.testing.assert_allclose(Rm[0], np.eye(3), atol=1e-12)
+    rays = t[:, :2] / t[:, 2:]
+    np.testing.assert_allclose(tm[0, 2], 1.0)  # (0.5 * 2 * 1 * 1 * 1) ** (1 / 5)
+    np.testing.assert_allclose(tm[0, :2], rays.mean(axis=0) * 1.0)
+    # a crop that gave no pose is left out of its group; a group of none gives none
+    R2, t2 = R.copy(), t.copy()
+    R2[2], t2[3, 2] = np.nan, -1.0
+    Rm, tm = combine_poses(np.concatenate([R2, R2]), np.concatenate([t2, np.full((5, 3), np.nan)]), 5)
+    np.testing.assert_allclose(Rm[0], project(R[[0, 1, 4]].sum(axis=0)), atol=1e-12)
+    np.testing.assert_allclose(tm[0, 2], np.exp(np.log(t[[0, 1, 4], 2]).mean()))
+    assert np.isnan(tm[1]).all() and np.isnan(Rm[1]).all()
+
+
+def test_the_chordal_mean_of_turns_either_side_is_the_middle_and_a_rotation():
+    Rm, _ = combine_poses(np.stack([_turn_z(10.0), _turn_z(30.0)]), np.array([[0, 0, 1.0]] * 2), 2)
+    np.testing.assert_allclose(Rm[0], _turn_z(20.0), atol=1e-12)
+    # the half turns about x, y and z sum to -I, whose nearest orthogonal matrix is the
+    # reflection -I; the mean must come out a proper rotation (det +1) all the same
+    half_turns = np.stack([np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])])
+    Rm, _ = combine_poses(half_turns, np.array([[0, 0, 1.0]] * 3), 3)
+    np.testing.assert_allclose(Rm[0] @ Rm[0].T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(Rm[0]), 1.0)
+
+
+def project(m: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(m)
+    return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+
+
+def test_decode_outputs_averages_each_detections_crops(helpers):
+    meta = helpers.make_metadata(obj_ids=(1, 2))
+    dets = [Detection(1, (100.0, 100.0, 60.0, 40.0)), Detection(2, (300.0, 200.0, 80.0, 80.0))]
+    squares = shifted_squares(np.array([[130.0, 120.0, 72.0], [340.0, 240.0, 96.0]]), 5)
+    # each crop reads the object a little differently
+    codes = np.array([0.05, -0.02, 1.1]) + np.random.default_rng(0).normal(0, 0.02, (10, 3))
+    outputs = np.concatenate([np.tile(np.eye(3).reshape(9), (10, 1)), codes], axis=1)
+    poses = decode_outputs(outputs, dets, squares, K, meta, crops_per_detection=5)
+    assert len(poses) == 2
+    for b, pose in enumerate(poses):
+        rows = slice(b * 5, (b + 1) * 5)
+        ts = decode_translation(codes[rows], np.broadcast_to(K, (5, 3, 3)), squares[rows], meta.translation)
+        z = np.exp(np.log(ts[:, 2]).mean())
+        np.testing.assert_allclose(pose.t[2], z)
+        np.testing.assert_allclose(pose.t[:2], (ts[:, :2] / ts[:, 2:]).mean(axis=0) * z)
+        np.testing.assert_allclose(pose.crop, squares[b * 5])  # the nominal square
+        assert not np.allclose(pose.t, ts[0])  # not just the nominal crop's pose
+    # one crop without a pose: the others still give one; none: the nominal crop's reason
+    bad = outputs.copy()
+    bad[1] = np.nan
+    bad[5:] = np.nan
+    one, none = decode_outputs(bad, dets, squares, K, meta, crops_per_detection=5)
+    assert one.valid and not none.valid and "NaN" in none.reason
+    with pytest.raises(ValueError, match=r"2 detections x 5 crops need \(10, 12\) outputs"):
+        decode_outputs(outputs[:2], dets, squares[:2], K, meta, crops_per_detection=5)
+
+
+def test_the_pipeline_feeds_five_crops_per_box_and_returns_one_pose_each(model_factory, helpers):
+    meta = helpers.make_metadata(obj_ids=(1, 2))
+    table = np.array([np.concatenate([helpers.rotation(0.1, 0.2, 0.3).reshape(9), np.zeros(3)]),
+                      np.concatenate([np.eye(3).reshape(9), np.zeros(3)])])
+    # translation codes: the crop's channel means, so each shifted crop decodes to its own pose
+    session = PoseSession(model_factory(table, meta, kind="probe"))
+    frame = Frame(image=np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8),
+                  index=0, timestamp=0.0, K=K)
+    boxes = [(1, (100, 100, 60, 40)), (2, (300, 200, 80, 80))]
+    one = PosePipeline(session).process(frame, boxes)
+    five_pipeline = PosePipeline(session, test_time_crops=5)
+    fed = []
+    infer = session.infer
+    session.infer = lambda batch, index, geometry=None: (fed.append((batch.shape, index.tolist())),
+                                                         infer(batch, index, geometry))[1]
+    five = five_pipeline.process(frame, boxes)
+    assert fed == [((10, 3, 32, 32), [0] * 5 + [1] * 5)]
+    assert len(five) == 2 and all(p.valid for p in five)
+    batch, squares = five_pipeline.preprocessor.crop_boxes(frame.image, [b for _, b in boxes], 5)
+    expected = decode_outputs(infer(batch, np.repeat([0, 1], 5)), [Detection(*b) for b in boxes], squares, K, meta,
+                              frame_size=(640, 480), crops=batch, crops_per_detection=5)
+    for a, b, e in zip(one, five, expected):
+        np.testing.assert_allclose(b.R, a.R, atol=1e-9)  # the same rotation from every crop
+        assert b.crop == a.crop
+        assert not np.allclose(b.t, a.t)  # shifted crops decode to other translations, averaged
+        np.testing.assert_allclose(b.t, e.t)
+    with pytest.raises(PoselectrError, match="--test-time-crops must be one of"):
+        PosePipeline(session, test_time_crops=2)
