@@ -26,6 +26,7 @@ from runtime.errors import PoselectrError
 from runtime.geometry import crop_geometry, decode_pose
 from runtime.metadata import ObjectInfo, depth_coefficients
 from runtime.paint_check import resolve_batch
+from runtime.test_time_crops import combine_poses
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -93,7 +94,8 @@ class EvaluationSet:
 def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], input_size: int,
                    translation: str, rotation: str, *, limit: int = 0, seed: int = 0,
                    exclude_selection: int = 0, targets: str | Path | None = None,
-                   detections: str | Path | None = None, n_points: int = 1000) -> EvaluationSet:
+                   detections: str | Path | None = None, n_points: int = 1000,
+                   test_time_crops: int = 1) -> EvaluationSet:
     """The crops of a split of the BOP root `data` for a model of `objects`.
 
     Crops are cut around the visible ground-truth box (instances >= 10% visible), or around
@@ -103,7 +105,8 @@ def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], 
     `exclude_selection` first drops the crops `poselectr train --val-limit exclude_selection`
     validated on when this split was its validation split (an online run's: the whole `train`
     split), so a checkpoint chosen by its best epoch on them is scored on crops that did not
-    choose it.
+    choose it. `test_time_crops` N > 1 decodes each instance from N crops, their poses averaged
+    (`runtime.test_time_crops`) before the box refinement and the paint check.
 
     Raises:
         PoselectrError: none of the model's objects is in the dataset; `exclude_selection` leaves
@@ -115,7 +118,8 @@ def evaluation_set(data: str | Path, split: str, objects: Iterable[ObjectInfo], 
     ids = [o.obj_id for o in objects]
     ds = PoseCropDataset(Path(data), split, input_size=input_size, train=False,
                          translation=translation, object_list=ids, targets=targets,
-                         detections=detections, min_visib=0.0 if targets else 0.1)
+                         detections=detections, min_visib=0.0 if targets else 0.1,
+                         test_time_crops=test_time_crops)
     present = [i for i in ids if i in ds.reader.objects]
     if not present:
         raise PoselectrError(f"none of the model's objects {ids} is in {data}/models/models_info.json "
@@ -180,7 +184,8 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
         predictor: see module doc.
         batches: dicts with `image` (B,3,S,S), `obj_index` (B,), `obj_id` (B,), `K` (B,3,3),
             `box` (B,3) [px], `R` (B,3,3), `t` (B,3) [m], `scene_id`, `im_id` (B,); numpy or
-            torch (converted with np.asarray).
+            torch (converted with np.asarray); with test-time crops also `tta_image`
+            (B,N-1,3,S,S) and `tta_box` (B,N-1,3), whose poses are averaged with the nominal's.
         translation: the model's translation mode.
         rotation: the model's rotation mode.
         objects: the model's objects, whose depth corrections (`ObjectInfo.depth_correction`),
@@ -190,10 +195,17 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
     objects = tuple(objects)
     records: list[PoseRecord] = []
     for b in batches:
-        out = predictor(_np(b["image"]).astype(np.float32), _np(b["obj_index"]).astype(np.int64),
-                        crop_geometry(_np(b["K"]), _np(b["box"])))
-        R, t = decode_pose(out, _np(b["K"]), _np(b["box"]), translation, rotation,
-                           depth_coefficients(objects, _np(b["obj_id"])))
+        image, index, K, box, ids = (_np(b[k]) for k in ("image", "obj_index", "K", "box", "obj_id"))
+        n = 1
+        if "tta_image" in b:  # test-time crops: the nominal crop and its shifts, decoded together
+            n = 1 + _np(b["tta_box"]).shape[1]
+            image = np.concatenate([image[:, None], _np(b["tta_image"])], axis=1).reshape(-1, *image.shape[1:])
+            box = np.concatenate([box[:, None], _np(b["tta_box"])], axis=1).reshape(-1, 3)
+            index, K, ids = (np.repeat(a, n, axis=0) for a in (index, K, ids))
+        out = predictor(image.astype(np.float32), index.astype(np.int64), crop_geometry(K, box))
+        R, t = decode_pose(out, K, box, translation, rotation, depth_coefficients(objects, ids))
+        if n > 1:
+            R, t = combine_poses(R, t, n)
         boxed = "det_box" in b
         if boxed:
             t, _ = refine_batch(R, t, _np(b["obj_id"]), _np(b["K"]), _np(b["det_box"]), objects,

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from runtime.arg_types import non_negative_int
+from runtime.arg_types import add_test_time_crops, non_negative_int
 
 HELP = "compare PyTorch, ONNX fp32 and int8 poses on held-out crops; non-zero exit if a gate fails"
 
@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the ONNX backends (host parity) (openvino: pip install openvino)")
+    add_test_time_crops(p)
 
 
 def file_labels(paths: list[Path]) -> list[str]:
@@ -52,7 +53,7 @@ def file_labels(paths: list[Path]) -> list[str]:
 
 def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: str, limit: int,
            gates, threads: int = 2, batch_size: int = 64, targets=None, detections=None,
-           backend: str = "onnxruntime") -> dict:
+           backend: str = "onnxruntime", test_time_crops: int = 1) -> dict:
     import torch
 
     from export.parity import run_parity
@@ -86,7 +87,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
         backends[name] = sess.infer
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
-                           targets=targets, detections=detections)
+                           targets=targets, detections=detections, test_time_crops=test_time_crops)
     return run_parity(backends, lambda: crops.batches(batch_size), m.translation, list(objects),
                       crops.points, gates, m.rotation)
 
@@ -171,6 +172,9 @@ def run(args: argparse.Namespace) -> int:
     check_output_file(args.out.with_suffix(".json"), "--out")
     check_output_file(args.out.with_suffix(".md"), "--out")
     if args.target != "host":
+        if args.test_time_crops != 1:
+            raise PoselectrError("--test-time-crops is for host parity (PyTorch vs ONNX); an emulated "
+                                 "target compares each file's single crops with the same file here")
         gates = Gates(1.0 if args.max_add_drop is None else args.max_add_drop,
                       1.0 if args.max_drift_mm is None else args.max_drift_mm, drift_int8=True)
         models = ([args.onnx] if args.onnx else []) + list(args.int8)
@@ -185,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
         raise PoselectrError("parity needs --checkpoint and --onnx (or --target aarch64 with ONNX files only)")
     report = parity(args.checkpoint, args.onnx, args.int8, args.data, args.split, args.limit,
                     Gates(args.max_add_drop, args.max_drift_mm), args.threads, args.batch_size,
-                    args.targets, args.detections, args.backend)
+                    args.targets, args.detections, args.backend, args.test_time_crops)
     print(parity_markdown(report))
     save_report(report, args.out)
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")

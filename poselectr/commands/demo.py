@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from runtime.arg_types import TRACK_SIZES
+from runtime.arg_types import TRACK_SIZES, add_test_time_crops
 
 HELP = "run the shipped edge int8 model on a synthetic moving scene; print poses and ADD; save demo.rrd"
 
@@ -42,6 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(colour-signature distance above D, 0..1; 0: no check)")
     p.add_argument("--track-size", choices=TRACK_SIZES, default=TRACK_SIZES[0],
                    help="with --track: how a pose sizes the next box (runtime.tracking.TrackerConfig)")
+    add_test_time_crops(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no per-frame lines")
 
 
@@ -82,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     info = {o.obj_id: o for o in known}
     source = SyntheticSource(meshes, obj_ids=[o.obj_id for o in known], frames=args.frames,
                              seed=args.seed)
-    pipeline = PosePipeline(session)
+    pipeline = PosePipeline(session, test_time_crops=args.test_time_crops)
     tracker = None
     if args.track:
         from runtime.tracking import PoseTracker, TrackerConfig

@@ -11,7 +11,7 @@ import argparse
 import os
 from pathlib import Path
 
-from runtime.arg_types import non_negative_int
+from runtime.arg_types import add_test_time_crops, non_negative_int
 
 HELP = "evaluate a checkpoint or an exported ONNX model on a BOP split: ADD(-S) per object, errors, AUC"
 
@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(an online run validates on the `train` split), so a best.pt is judged "
                         "on crops that did not choose its epoch")
     p.add_argument("--k", type=float, default=0.1, help="threshold as a fraction of the diameter")
+    add_test_time_crops(p)
     p.add_argument("--bop-csv", type=Path, help="also write BOP results CSV here")
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
@@ -37,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0,
                         batch_size: int = 64, k: float = 0.1, targets=None, detections=None,
-                        exclude_selection: int = 0):
+                        exclude_selection: int = 0, test_time_crops: int = 1):
     """(summary, records, objects, title) of a checkpoint on a split (fp32 PyTorch)."""
     from poselectr.checkpoint import model_from_checkpoint
     from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
@@ -46,14 +47,15 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
     objects = objects_from_checkpoint(ckpt)
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
-                           targets=targets, detections=detections, exclude_selection=exclude_selection)
+                           targets=targets, detections=detections, exclude_selection=exclude_selection,
+                           test_time_crops=test_time_crops)
     summary, records = crops.evaluate(torch_predictor(model), batch_size, k)
     return summary, records, objects, f"{cfg.preset}/{cfg.variant}"
 
 
 def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size: int = 64,
                   k: float = 0.1, targets=None, detections=None, threads: int = 2,
-                  backend: str = "onnxruntime", exclude_selection: int = 0):
+                  backend: str = "onnxruntime", exclude_selection: int = 0, test_time_crops: int = 1):
     """(summary, records, objects, title) of an exported ONNX file, run by the runtime's session
     on `backend` (onnxruntime or openvino)."""
     from poselectr.evaluate import evaluation_set
@@ -63,7 +65,7 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
     meta = sess.metadata
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
                            limit=limit, targets=targets, detections=detections,
-                           exclude_selection=exclude_selection)
+                           exclude_selection=exclude_selection, test_time_crops=test_time_crops)
     summary, records = crops.evaluate(sess.infer, batch_size, k)
     return summary, records, meta.objects, f"{Path(path).name} ({backend})"
 
@@ -82,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(args.bop_csv, "--bop-csv", (".csv",))
     torch.set_num_threads(args.threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
     common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,
-                  detections=args.detections, exclude_selection=args.exclude_selection)
+                  detections=args.detections, exclude_selection=args.exclude_selection,
+                  test_time_crops=args.test_time_crops)
     if args.model is not None:
         summary, records, objects, title = evaluate_onnx(args.model, args.data, args.split,
                                                          threads=args.threads, backend=args.backend, **common)

@@ -38,6 +38,7 @@ from poselectr.data.bop import BopReader, Detection, Instance, box_iou, load_det
 from runtime.errors import PoselectrError
 from runtime.geometry import TRANSLATION_MODES, encode_rotation, encode_translation, square_box
 from runtime.preprocess import crop as runtime_crop
+from runtime.test_time_crops import check_count, shifted_squares
 
 _log = logging.getLogger(__name__)
 
@@ -78,6 +79,9 @@ class PoseCropDataset(torch.utils.data.Dataset):
         object_list: the object ids that define `obj_index` (pass the trained model's list so
             indices agree across datasets); defaults to all objects of the dataset.
         scene_ids: restrict to these scenes.
+        test_time_crops: N >= 1 crops per item for evaluation (`runtime.test_time_crops`): the
+            nominal crop is `image`, the N - 1 shifted ones `tta_image` (N - 1, 3, S, S) with
+            their boxes `tta_box` (N - 1, 3); one image decode serves all N.
         seed: None draws fresh jitter every time; an int makes item i of epoch e reproducible
             (call `set_epoch` each epoch to vary it).
     """
@@ -103,6 +107,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         object_list: list[int] | None = None,
         scene_ids: list[int] | None = None,
         seed: int | None = None,
+        test_time_crops: int = 1,
     ) -> None:
         if translation not in TRANSLATION_MODES:
             raise PoselectrError(f"unknown translation mode {translation!r}; choose one of {TRANSLATION_MODES}")
@@ -120,6 +125,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
         self.scale = float(scale)
         self.scale_jitter = (float(scale_jitter[0]), float(scale_jitter[1]))
         self.shift_jitter = float(shift_jitter)
+        self.test_time_crops = check_count(test_time_crops)
         if augment is None:
             augment = ColorAugment() if train else False
         self.augment = augment or None
@@ -245,6 +251,14 @@ class PoseCropDataset(torch.utils.data.Dataset):
         else:
             x = crop.astype(np.float32) * np.float32(1.0 / 255.0)
         x = (x - self._mean) * self._inv_std
+        extra = {}
+        if self.test_time_crops > 1:
+            boxes = shifted_squares(box[None], self.test_time_crops)[1:]
+            shifted = [cv2.cvtColor(runtime_crop(img, b, S), cv2.COLOR_BGR2RGB).astype(np.float32)
+                       * np.float32(1.0 / 255.0) for b in boxes]
+            extra = {"tta_image": torch.from_numpy(np.ascontiguousarray(
+                         ((np.stack(shifted) - self._mean) * self._inv_std).transpose(0, 3, 1, 2))),
+                     "tta_box": torch.from_numpy(boxes.astype(np.float32))}
         code = encode_translation(inst.t, inst.K, box, self.translation)
         rot = encode_rotation(inst.R, inst.t, self.rotation)
         target = np.concatenate([rot.reshape(9), code]).astype(np.float32)
@@ -267,6 +281,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
             "im_id": torch.tensor(inst.im_id, dtype=torch.int64),
             "gt_index": torch.tensor(inst.gt_index, dtype=torch.int64),
             "score": torch.tensor(det.score if det is not None else 1.0, dtype=torch.float32),
+            **extra,
         }
 
 

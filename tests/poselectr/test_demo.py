@@ -2,6 +2,7 @@
 
 import re
 
+import pytest
 import torch
 
 from export.onnx_export import export_onnx
@@ -71,3 +72,13 @@ def test_shipped_model_keeps_every_track_over_300_demo_frames(capsys):
     out = capsys.readouterr().out
     assert "tracking: 3 of 3 tracks alive at the end" in out, out[-600:]
     assert "over 900 poses" in out
+
+
+def test_demo_with_test_time_crops_scores_one_pose_per_object(tmp_path, capsys):
+    model = str(_model(tmp_path, ["block", "can"]))
+    assert main(["demo", "--model", model, "--frames", "2", "--no-rerun", "--test-time-crops", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "over 4 poses" in out and "2 frames, 20 crops" in out  # one pose of 5 crops per object
+    with pytest.raises(SystemExit):  # a usage error, before anything runs
+        main(["demo", "--model", model, "--no-rerun", "--test-time-crops", "3"])
+    assert "--test-time-crops: invalid choice: 3 (choose from 1, 5)" in capsys.readouterr().err
