@@ -10,7 +10,8 @@ variant (the nominal box scaled and shifted by a fixed pattern) and scores each 
 their combinations:
 
 - "mean": translations averaged in (x/z, y/z, log z), rotations by the chordal mean (the nearest
-  rotation to the sum of the matrices);
+  rotation to the sum of the matrices), as `runtime.test_time_crops.combine_poses` (the
+  runtime's `--test-time-crops`) averages them;
 - "recentre": a second pass whose box is centred on the first pass's projected centre (same side).
 
     python -m benchmarks.test_time_crops --checkpoint poselectr/assets/edge.pt --data data/synth \\
@@ -28,26 +29,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from runtime.geometry import project_points, project_to_so3
+from runtime.geometry import project_points
+from runtime.test_time_crops import combine_poses
 
 # (scale of the box side, x shift, y shift as fractions of the side): the nominal box first
 VARIANTS: tuple[tuple[float, float, float], ...] = (
     (1.0, 0.0, 0.0), (0.9, 0.0, 0.0), (1.1, 0.0, 0.0),
     (1.0, 0.06, 0.06), (1.0, -0.06, -0.06), (1.0, 0.06, -0.06), (1.0, -0.06, 0.06),
 )
-
-
-def chordal_mean(Rs: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) rotations -> (3, 3) the rotation nearest (Frobenius) to their sum."""
-    return project_to_so3(Rs.sum(axis=0))
-
-
-def mean_translation(ts: np.ndarray) -> np.ndarray:
-    """(n, 3) translations [m] -> (3,) their mean in (x/z, y/z, log z): the mean ray and the
-    geometric mean depth, so a far outlier weighs no more than a near one."""
-    z = np.exp(np.log(ts[:, 2]).mean())
-    ray = (ts[:, :2] / ts[:, 2:3]).mean(axis=0)
-    return np.array([ray[0] * z, ray[1] * z, z])
 
 
 def run_with_boxes(es, predictor, box_fn) -> list:
@@ -62,12 +51,12 @@ def run_with_boxes(es, predictor, box_fn) -> list:
 
 
 def combine(runs: list[list]) -> list:
-    """Per-crop mean pose over several runs of the same crops."""
-    out = []
-    for recs in zip(*runs, strict=True):
-        out.append(replace(recs[0], R_est=chordal_mean(np.stack([r.R_est for r in recs])),
-                           t_est=mean_translation(np.stack([r.t_est for r in recs]))))
-    return out
+    """Per-crop mean pose over several runs of the same crops (`runtime.test_time_crops`'s)."""
+    n = len(runs)
+    groups = list(zip(*runs, strict=True))
+    R, t = combine_poses(np.array([[r.R_est for r in g] for g in groups]).reshape(-1, 3, 3),
+                         np.array([[r.t_est for r in g] for g in groups]).reshape(-1, 3), n)
+    return [replace(g[0], R_est=R[i], t_est=t[i]) for i, g in enumerate(groups)]
 
 
 def main(argv: list[str] | None = None) -> int:
