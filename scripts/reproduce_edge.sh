@@ -92,3 +92,7 @@ $P export --checkpoint poselectr/assets/edge.pt --out poselectr/assets/edge.onnx
 $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onnx \
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test \
   --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge9/parity
+# the same model decoded from five crops per box (`--test-time-crops 5`, docs/RESULTS.md,
+# "Test-time crops": 71.5% on the test split, int8 drift 1.05 mm)
+$P eval --checkpoint poselectr/assets/edge.pt --data data/synth --split test --test-time-crops 5 \
+  --out runs/edge9/eval_tta

@@ -21,8 +21,8 @@
 # c0 + c1 |r|^2 in the estimated ray) on the separate validation root data/lmo_val (400 images of
 # their own scenes, never the test split) into the checkpoint, whose exports carry it
 # (docs/RESULTS.md, "The shipped LM-O model, Dec 21"), and since the evening also the box
-# refinement's per-object scale bias (`--box-weight`, default 0.25; docs/RESULTS.md, first
-# section: 44.0 -> 46.7% on test). int8: the export defaults (portable
+# refinement's per-object scale bias (`--box-weight`, default 0.25; docs/RESULTS.md, "The box
+# refinement": 44.0 -> 46.7% on test). int8: the export defaults (portable
 # weights, sequential GPTQ rounding, residual adds and boundaries in float) but MinMax activation
 # ranges: the shipped lmo.int8.onnx predates the MSE ranges default (on validation an earlier,
 # not reproducible version of them took its drift from 2.10 to 1.86 mm; the file is not
