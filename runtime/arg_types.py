@@ -18,11 +18,12 @@ TEST_TIME_CROPS = (1, 5)
 
 
 def add_test_time_crops(parser: argparse.ArgumentParser) -> None:
-    """`--test-time-crops N` for the commands that decode poses (run, demo, eval)."""
+    """`--test-time-crops N` for the commands that decode poses (run, demo, eval, parity)."""
     parser.add_argument("--test-time-crops", type=int, choices=TEST_TIME_CROPS, default=1, metavar="N",
                         help=f"crops per box whose poses are averaged: 1 (default) or {TEST_TIME_CROPS[-1]} "
-                             "(the box shifted along its diagonals: about 2 points more ADD(-S) "
-                             f"for {TEST_TIME_CROPS[-1]}x the inference; docs/RESULTS.md)")
+                             "(the box shifted along its diagonals: about 2 points more ADD(-S) with "
+                             "boxes from a detector or a boxes file, none with the tracker's own boxes; "
+                             f"{TEST_TIME_CROPS[-1]}x the crops; docs/RESULTS.md)")
 
 
 def _integer(text: str) -> int:

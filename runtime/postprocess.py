@@ -2,7 +2,8 @@
 
 A row the model got wrong in a way that cannot be a pose (NaN/inf, or an object decoded behind
 the camera) comes back as a `Pose` with ``valid=False``, NaN R and t and the reason, so one bad
-crop neither aborts the frame nor passes as a measurement.
+crop neither aborts the frame nor passes as a measurement. With test-time crops
+(`runtime.test_time_crops`) a detection is invalid only when none of its crops gave a pose.
 """
 
 from __future__ import annotations
@@ -44,10 +45,11 @@ class Pose:
         R: (3, 3) rotation, model to camera (NaN when not valid).
         t: (3,) translation [m], model origin in camera coordinates (NaN when not valid).
         box: (x, y, w, h) [px] detection box, or None for a whole-frame crop.
-        crop: (cx, cy, side) [px] square box the network saw.
+        crop: (cx, cy, side) [px] square box the network saw (the nominal one of test-time crops).
         score: the detection's confidence (1.0 where none was given).
         valid: False when the output could not be a pose; `reason` says why.
         reason: empty when valid.
+        raw: (12,) the network's output for the crop (the nominal one of test-time crops).
     """
 
     obj_id: int
@@ -128,8 +130,8 @@ def decode_outputs(
     squares = np.asarray(squares, dtype=np.float64).reshape(-1, 3)
     B = len(detections)
     rows = B * n
+    what = f"{B} detections" + (f" x {n} crops" if n > 1 else "")
     if outputs.shape != (rows, 12) or squares.shape != (rows, 3):
-        what = f"{B} detections" + (f" x {n} crops" if n > 1 else "")
         raise ValueError(
             f"{what} need ({rows}, 12) outputs and ({rows}, 3) boxes, got {outputs.shape} and "
             f"{squares.shape}"
@@ -138,7 +140,7 @@ def decode_outputs(
         crops = np.asarray(crops)
         S = metadata.input_size
         if crops.shape != (rows, 3, S, S):
-            raise ValueError(f"{B} detections need ({rows}, 3, {S}, {S}) crops (the network's inputs), "
+            raise ValueError(f"{what} need ({rows}, 3, {S}, {S}) crops (the network's inputs), "
                              f"got {crops.shape}")
     R = np.full((rows, 3, 3), np.nan)
     t = np.full((rows, 3), np.nan)

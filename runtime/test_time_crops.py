@@ -2,8 +2,10 @@
 
 Where a box happens to cut, and at which sub-cell phase of the feature grid the object sits,
 moves the network's estimate a little; crops shifted by a few percent of the box see the same
-object at other phases, and their mean pose is better than any one of them (the edge model:
-+2.4 points of ADD(-S) 0.1d on validation crops for 5 crops, docs/RESULTS.md). It costs one
+object at other phases, and their mean pose is better than any one of them (the edge model, 5
+crops: +2.6 points of ADD(-S) 0.1d on the validation gate crops, +2.4 on the test split,
+docs/RESULTS.md). The box refinement is what turns the averaged, better rotation into a better
+depth, so boxes the tracker made (which it does not refine by) gain nothing. It costs one
 inference per crop, so it is an option (`--test-time-crops N`), not the default.
 
 The crops of detection b are rows b * N .. b * N + N - 1 of a batch, the nominal square first,
@@ -29,9 +31,10 @@ assert CHOICES == (1, len(SHIFTS))
 def check_count(n: int) -> int:
     """`n` if it is a number of test-time crops the decoders support; a `PoselectrError` naming
     the choices otherwise."""
-    if n not in CHOICES:
-        raise PoselectrError(f"--test-time-crops must be one of {', '.join(map(str, CHOICES))}, got {n}")
-    return n
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n not in CHOICES:
+        raise PoselectrError(f"test-time crops (--test-time-crops) must be one of "
+                             f"{', '.join(map(str, CHOICES))}, got {n!r}")
+    return int(n)
 
 
 def shifted_squares(squares: np.ndarray, n: int) -> np.ndarray:

@@ -93,6 +93,7 @@ $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onn
   --int8 poselectr/assets/edge.int8.onnx --data data/synth --split test \
   --max-add-drop 1.0 --max-drift-mm 0.01 --out runs/edge9/parity
 # the same model decoded from five crops per box (`--test-time-crops 5`, docs/RESULTS.md,
-# "Test-time crops": 71.5% on the test split, int8 drift 1.05 mm)
+# "Test-time crops": 71.5% on the test split; the parity command above with the same flag gives
+# the int8 drift of the averaged poses, 1.05 mm)
 $P eval --checkpoint poselectr/assets/edge.pt --data data/synth --split test --test-time-crops 5 \
   --out runs/edge9/eval_tta

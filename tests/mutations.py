@@ -636,6 +636,24 @@ MUTANTS: list[Mutant] = [
         "the box refinement and the paint check read a shifted crop as the one the box was cut for",
     ),
     Mutant(
+        "tta-whole-frame-crops-repeated",
+        "runtime/pipeline.py",
+        "                batch = np.tile(batch, (len(dets), 1, 1, 1))",
+        "                batch = np.repeat(batch, len(dets), axis=0)",
+        ["tests/runtime/test_test_time_crops.py"],
+        "several whole-frame detections get one another's shifted crops",
+    ),
+    Mutant(
+        "tta-refined-per-crop",
+        "runtime/postprocess.py",
+        "    if n > 1:\n        R, t = combine_poses(R, t, n)\n",
+        "    if n > 1:\n        t = refine_batch(R, t, np.repeat([d.obj_id for d in detections], n), K, "
+        "np.repeat([d.box for d in detections], n, axis=0), metadata.objects, frame_size)[0]\n"
+        "        R, t = combine_poses(R, t, n)\n",
+        ["tests/runtime/test_test_time_crops.py"],
+        "each crop's pose is box-refined before the average, and the average refined again",
+    ),
+    Mutant(
         "tta-arithmetic-mean-depth",
         "runtime/test_time_crops.py",
         "        z = np.exp(np.log(ts[:, 2]).mean())",

@@ -88,8 +88,10 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
                            targets=targets, detections=detections, test_time_crops=test_time_crops)
-    return run_parity(backends, lambda: crops.batches(batch_size), m.translation, list(objects),
-                      crops.points, gates, m.rotation)
+    report = run_parity(backends, lambda: crops.batches(batch_size), m.translation, list(objects),
+                        crops.points, gates, m.rotation)
+    report["test_time_crops"] = test_time_crops
+    return report
 
 
 def target_parity(models: list[Path], data: Path, split: str, limit: int, gates, target: str = "aarch64",

@@ -50,7 +50,7 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
                            targets=targets, detections=detections, exclude_selection=exclude_selection,
                            test_time_crops=test_time_crops)
     summary, records = crops.evaluate(torch_predictor(model), batch_size, k)
-    return summary, records, objects, f"{cfg.preset}/{cfg.variant}"
+    return summary, records, objects, f"{cfg.preset}/{cfg.variant}" + _crops_label(test_time_crops)
 
 
 def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size: int = 64,
@@ -67,7 +67,11 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
                            limit=limit, targets=targets, detections=detections,
                            exclude_selection=exclude_selection, test_time_crops=test_time_crops)
     summary, records = crops.evaluate(sess.infer, batch_size, k)
-    return summary, records, meta.objects, f"{Path(path).name} ({backend})"
+    return summary, records, meta.objects, f"{Path(path).name} ({backend})" + _crops_label(test_time_crops)
+
+
+def _crops_label(n: int) -> str:
+    return f", {n} test-time crops" if n > 1 else ""
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
                                                          threads=args.threads, backend=args.backend, **common)
     else:
         summary, records, objects, title = evaluate_checkpoint(args.checkpoint, args.data, args.split, **common)
+    summary["test_time_crops"] = args.test_time_crops  # so a five-crop eval.json tells itself apart
     table = markdown_table(summary, f"{title} on {args.data.name}/{args.split}")
     print(table)
     if summary["mean"].get("missed"):

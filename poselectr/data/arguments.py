@@ -12,7 +12,8 @@ def add_data_arguments(p: argparse.ArgumentParser, default_split: str = "test") 
     p.add_argument("--data", required=True, type=Path, help="BOP dataset root (models/, splits)")
     p.add_argument("--split", default=default_split, help="split folder to evaluate on")
     p.add_argument("--limit", type=non_negative_int, default=0, help="use at most N crops (0: all)")
-    p.add_argument("--batch-size", type=positive_int, default=64)
+    p.add_argument("--batch-size", type=positive_int, default=64,
+                   help="instances per inference batch (default 64; with --test-time-crops N, N crops each)")
     p.add_argument("--targets", default=None, metavar="FILE",
                    help="BOP targets file selecting the instances (e.g. test_targets_bop19.json; a "
                         "relative name is looked up in --data too); default: every instance >= 10%% visible")

@@ -126,6 +126,8 @@ class PoseCropDataset(torch.utils.data.Dataset):
         self.scale_jitter = (float(scale_jitter[0]), float(scale_jitter[1]))
         self.shift_jitter = float(shift_jitter)
         self.test_time_crops = check_count(test_time_crops)
+        if train and self.test_time_crops > 1:
+            raise PoselectrError("test-time crops are for evaluation; a training dataset jitters its own crops")
         if augment is None:
             augment = ColorAugment() if train else False
         self.augment = augment or None

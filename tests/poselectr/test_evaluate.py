@@ -83,6 +83,13 @@ def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
     for name in ("can", "ell"):
         assert with_dets["per_object"][name]["add_or_adds"] == summary["per_object"][name]["add_or_adds"]
     assert "had no detection" in capsys.readouterr().out
+    assert summary["test_time_crops"] == 1
+    # five crops: the same instances, a file that says so, and a table title that does too
+    assert main(["eval", "--checkpoint", str(out / "full" / "last.pt"), "--data", str(small_bop),
+                 "--out", str(ev / "tta"), "--test-time-crops", "5", "--batch-size", "3"]) == 0
+    tta = json.loads((ev / "tta" / "eval.json").read_text())
+    assert tta["test_time_crops"] == 5 and tta["mean"]["n"] == summary["mean"]["n"]
+    assert "5 test-time crops" in capsys.readouterr().out
 
 
 def test_exclude_selection_scores_exactly_the_crops_the_trainer_did_not_validate_on(small_bop):

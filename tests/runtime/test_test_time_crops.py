@@ -29,8 +29,9 @@ def test_shifted_squares_follow_each_square_nominal_first():
         np.testing.assert_allclose(group[:, 2], sq[2])  # same side
         np.testing.assert_allclose(group[:, :2] - sq[:2], np.array(SHIFTS) * sq[2])
     np.testing.assert_allclose(shifted_squares(squares, 1), squares)
-    with pytest.raises(PoselectrError, match="--test-time-crops must be one of 1, 5"):
-        check_count(3)
+    for bad in (3, 5.0, True, "5"):
+        with pytest.raises(PoselectrError, match=r"test-time crops \(--test-time-crops\) must be one of 1, 5"):
+            check_count(bad)
 
 
 def test_the_mean_pose_is_the_chordal_mean_and_the_mean_ray_at_the_geometric_depth():
@@ -119,5 +120,55 @@ def test_the_pipeline_feeds_five_crops_per_box_and_returns_one_pose_each(model_f
         assert b.crop == a.crop
         assert not np.allclose(b.t, a.t)  # shifted crops decode to other translations, averaged
         np.testing.assert_allclose(b.t, e.t)
-    with pytest.raises(PoselectrError, match="--test-time-crops must be one of"):
+    with pytest.raises(PoselectrError, match="must be one of 1, 5, got 2"):
         PosePipeline(session, test_time_crops=2)
+
+
+def test_whole_frame_crops_of_several_detections_are_each_detections_five(model_factory, helpers):
+    meta = helpers.make_metadata(obj_ids=(1, 2))
+    table = np.array([np.concatenate([np.eye(3).reshape(9), [0.0, 0.0, 1.0]])] * 2)
+    session = PoseSession(model_factory(table, meta))
+    fed = []
+    infer = session.infer
+    session.infer = lambda batch, index, geometry=None: (fed.append((batch.copy(), index.copy())),
+                                                         infer(batch, index, geometry))[1]
+    frame = Frame(image=np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8),
+                  index=0, timestamp=0.0, K=K)
+    poses = PosePipeline(session, test_time_crops=5).process(frame, [(1, None), (2, None)])
+    batch, index = fed[0]
+    assert len(poses) == 2 and batch.shape[0] == 10 and index.tolist() == [0] * 5 + [1] * 5
+    np.testing.assert_array_equal(batch[:5], batch[5:])  # the frame's five crops, for each object
+    assert not np.allclose(batch[0], batch[1])  # a group holds five different crops
+
+
+def _box_refined_meta(helpers):
+    """A metadata whose object is a 100 x 60 x 40 mm box refined wholly by its box fit."""
+    from dataclasses import replace
+
+    corners = [(x, y, z) for x in (-0.05, 0.05) for y in (-0.03, 0.03) for z in (-0.02, 0.02)]
+    meta = helpers.make_metadata(obj_ids=(1,), translation="absolute")
+    obj = replace(meta.objects[0], outline=tuple(corners), box_fit=(1.0, 0.0))
+    return replace(meta, objects=(obj,)), np.array(corners)
+
+
+def test_the_box_refinement_runs_once_on_the_averaged_pose_and_not_on_tracked_boxes(helpers):
+    from runtime.box_fit import projected_extent, refine_batch
+
+    meta, corners = _box_refined_meta(helpers)
+    R_true, t_true = helpers.rotation(0.5, -0.3, 0.2), np.array([0.02, -0.01, 0.6])
+    u0, u1, v0, v1 = projected_extent(R_true, t_true, corners, K)
+    box = (u0 + 0.5, v0 + 0.5, u1 - u0, v1 - v0)
+    # each crop's rotation a different few degrees off, its translation 3-5% too far
+    Rs = [helpers.rotation(0.5 + 0.05 * k, -0.3 - 0.03 * k, 0.2 + 0.04 * (k % 2)) for k in range(5)]
+    ts = [t_true * (1.03 + 0.005 * k) for k in range(5)]
+    outputs = np.array([np.concatenate([R.reshape(9), t]) for R, t in zip(Rs, ts)])
+    squares = shifted_squares(np.array([[u0 + (u1 - u0) / 2, v0 + (v1 - v0) / 2, 1.2 * max(u1 - u0, v1 - v0)]]), 5)
+    given, tracked = (decode_outputs(outputs, [Detection(1, box, tracked=tr)], squares, K, meta, (640, 480),
+                                     crops_per_detection=5)[0] for tr in (False, True))
+    R_mean, t_mean = combine_poses(np.array(Rs), np.array(ts), 5)
+    expected, _ = refine_batch(R_mean, t_mean, [1], K, np.array([box]), meta.objects, (640, 480))
+    np.testing.assert_allclose(given.R, R_mean[0], atol=1e-12)
+    np.testing.assert_allclose(given.t, expected[0], atol=1e-9)  # fitted once, at the mean rotation
+    per_crop, _ = refine_batch(np.array(Rs), np.array(ts), [1] * 5, K, np.array([box] * 5), meta.objects, (640, 480))
+    assert not np.allclose(given.t, combine_poses(np.array(Rs), per_crop, 5)[1][0], atol=1e-6)
+    np.testing.assert_allclose(tracked.t, t_mean[0], atol=1e-12)  # no refinement by the tracker's box

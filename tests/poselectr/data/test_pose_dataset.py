@@ -94,6 +94,8 @@ def test_test_time_crops_are_the_runtimes_five_crops(tiny_root: Path) -> None:
         np.testing.assert_allclose(batch[0], item["image"].numpy(), atol=1e-5)
         np.testing.assert_allclose(batch[1:], item["tta_image"].numpy(), atol=1e-5)
     assert "tta_image" not in PoseCropDataset(tiny_root, "train", input_size=64, min_visib=0.0)[0]
+    with pytest.raises(PoselectrError, match="test-time crops are for evaluation"):
+        PoseCropDataset(tiny_root, "train", input_size=64, train=True, test_time_crops=5)
 
 def test_crop_is_centred_on_the_object(tiny_root: Path) -> None:
     """Without jitter, the projected object origin falls inside the crop near its centre."""
