@@ -157,8 +157,8 @@ def decode_outputs(
     if n > 1:
         R, t = combine_poses(R, t, n)
         reasons = ["" if np.all(np.isfinite(t[b])) else r for b, r in enumerate(reasons)]
-    squares, outputs = squares[nominal], outputs[nominal]
-    crops = None if crops is None else crops[nominal]
+        squares, outputs = squares[nominal], outputs[nominal]
+        crops = None if crops is None else crops[nominal]  # (one crop: no copy on the hot path)
     ok = np.array([not r for r in reasons], bool)
     if ok.any():
         boxed = np.array([d.box is not None and not d.tracked for d in detections]) & ok
