@@ -187,11 +187,16 @@ class Undistorter:
         return out
 
 
+MAX_BOX_FRAMES = 100
+"""Largest box side accepted, in frame sides: an object 100x the frame is a unit mistake."""
+
+
 def check_box(box: Sequence[float], width: int, height: int) -> Box:
     """Validate a (x, y, w, h) [px] box against a frame of `width` x `height`.
 
-    Boxes reaching past the frame edge are fine (their crop is padded); boxes of zero area or
-    not overlapping the frame are refused.
+    Boxes reaching past the frame edge are fine (their crop is padded); boxes of zero area, not
+    overlapping the frame, or more than `MAX_BOX_FRAMES` frames across are refused (a side
+    near the float limit would overflow to inf once scaled into a crop square).
     """
     try:
         x, y, w, h = (float(v) for v in box)
@@ -201,6 +206,11 @@ def check_box(box: Sequence[float], width: int, height: int) -> Box:
         raise FrameError(f"box {box!r} contains NaN or inf")
     if w <= 0 or h <= 0:
         raise FrameError(f"box (x={x:g}, y={y:g}, w={w:g}, h={h:g}) has zero or negative area")
+    if max(w, h) > MAX_BOX_FRAMES * max(width, height):
+        raise FrameError(
+            f"box (x={x:g}, y={y:g}, w={w:g}, h={h:g}) is over {MAX_BOX_FRAMES}x the {width}x{height} "
+            "frame; boxes are (x, y, w, h) in pixels of the frame"
+        )
     if x >= width or y >= height or x + w <= 0 or y + h <= 0:
         raise FrameError(
             f"box (x={x:g}, y={y:g}, w={w:g}, h={h:g}) lies outside the {width}x{height} frame"

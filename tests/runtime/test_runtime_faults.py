@@ -13,7 +13,7 @@ import tracemalloc
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from poselectr.cli import main
@@ -510,6 +510,7 @@ def test_pipeline_fuzz(rig):
                     st.one_of(st.none(), st.tuples(number, number, number, number)))
 
     @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+    @example(dets=[(1, (0.0, 0.0, 1.0, 1.0)), (1, (0.0, 0.0, 1.0, 1.7e308))], size=(480, 640))
     @given(dets=st.one_of(st.none(), st.lists(det, max_size=4)),
            size=st.sampled_from([(480, 640), (240, 320), (120, 160), (480, 480)]))
     def check(dets, size):

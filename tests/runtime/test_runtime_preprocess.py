@@ -66,6 +66,7 @@ def test_bad_frames_are_refused(image, message):
 
 def test_boxes_checked():
     assert check_box((-10, -10, 20, 20), 64, 48) == (-10.0, -10.0, 20.0, 20.0)  # partly outside: ok
+    assert check_box((0, 0, 10, 6400), 64, 48) == (0.0, 0.0, 10.0, 6400.0)  # 100 frames: the limit
     for box, message in [
         ((0, 0, 0, 10), "zero or negative area"),
         ((0, 0, 10, -1), "zero or negative area"),
@@ -74,6 +75,7 @@ def test_boxes_checked():
         ((0, 48, 5, 5), "outside"),
         ((0, np.nan, 5, 5), "NaN"),
         ((0, 0, 5), "4 numbers"),
+        ((0, 0, 1, 1.7e308), "over 100x the 64x48 frame"),  # x 1.2 crop scale would be inf
     ]:
         with pytest.raises(FrameError, match=message):
             check_box(box, 64, 48)
