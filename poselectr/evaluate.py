@@ -26,7 +26,7 @@ from runtime.errors import PoselectrError
 from runtime.geometry import crop_geometry, decode_pose
 from runtime.metadata import ObjectInfo, depth_coefficients
 from runtime.paint_check import resolve_batch
-from runtime.test_time_crops import combine_poses
+from runtime.test_time_crops import combine_poses, unturn
 
 Predictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -197,7 +197,7 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
     for b in batches:
         image, index, K, box, ids = (_np(b[k]) for k in ("image", "obj_index", "K", "box", "obj_id"))
         n = 1
-        if "tta_image" in b:  # test-time crops: the nominal crop and its shifts, decoded together
+        if "tta_image" in b:  # test-time crops: the nominal crop and the others, decoded together
             n = 1 + _np(b["tta_box"]).shape[1]
             image = np.concatenate([image[:, None], _np(b["tta_image"])], axis=1).reshape(-1, *image.shape[1:])
             box = np.concatenate([box[:, None], _np(b["tta_box"])], axis=1).reshape(-1, 3)
@@ -205,7 +205,7 @@ def predict(predictor: Predictor, batches: Iterable[dict], translation: str,
         out = predictor(image.astype(np.float32), index.astype(np.int64), crop_geometry(K, box))
         R, t = decode_pose(out, K, box, translation, rotation, depth_coefficients(objects, ids))
         if n > 1:
-            R, t = combine_poses(R, t, n)
+            R, t = combine_poses(*unturn(R, t, K, box, n), n)
         boxed = "det_box" in b
         if boxed:
             t, _ = refine_batch(R, t, _np(b["obj_id"]), _np(b["K"]), _np(b["det_box"]), objects,

@@ -13,17 +13,17 @@ import math
 # `runtime.tracking.TrackerConfig.size`'s choices, here so the CLIs offer them without importing
 # numpy at startup; the first is the default.
 TRACK_SIZES = ("depth", "pose")
-# `runtime.test_time_crops.CHOICES`, for the same reason: one crop per box, or five
-TEST_TIME_CROPS = (1, 5)
+# `runtime.test_time_crops.CHOICES`, for the same reason: one crop per box, or a pattern of them
+TEST_TIME_CROPS = (1, 4, 5)
 
 
 def add_test_time_crops(parser: argparse.ArgumentParser) -> None:
     """`--test-time-crops N` for the commands that decode poses (run, demo, eval, parity)."""
     parser.add_argument("--test-time-crops", type=int, choices=TEST_TIME_CROPS, default=1, metavar="N",
-                        help=f"crops per box whose poses are averaged: 1 (default) or {TEST_TIME_CROPS[-1]} "
-                             "(the box shifted along its diagonals: about 2 points more ADD(-S) with "
-                             "boxes from a detector or a boxes file, none with the tracker's own boxes; "
-                             f"{TEST_TIME_CROPS[-1]}x the crops; docs/RESULTS.md)")
+                        help="crops per box whose poses are averaged: 1 (default); 4, the box turned by "
+                             "0/90/180/270 deg (the better); 5, the box and 4 shifts along its diagonals. "
+                             "They pay with boxes from a detector or a boxes file, little with the tracker's own "
+                             "boxes; N x the inference (docs/RESULTS.md)")
 
 
 def _integer(text: str) -> int:

@@ -289,18 +289,48 @@ def square_box(x: float, y: float, w: float, h: float, scale: float = 1.0) -> np
     return np.array([x + 0.5 * w, y + 0.5 * h, max(w, h) * scale], dtype=np.float64)
 
 
-def crop_matrix(box: np.ndarray, out_size: int) -> np.ndarray:
+def crop_matrix(box: np.ndarray, out_size: int, angle: float = 0.0) -> np.ndarray:
     """2x3 affine map from frame pixels to crop pixels for `cv2.warpAffine`.
 
     Args:
         box: (3,) square box (cx, cy, size) [px].
         out_size: side of the output crop [px].
+        angle: turn of the crop's content about its centre [rad], x towards y in pixel
+            coordinates (clockwise on screen): a pixel at offset d from the box centre lands at
+            rot(angle) d from the crop centre. 0: the plain crop training uses.
     """
     cx, cy, size = (float(v) for v in box)
     if not size > 0:
         raise ValueError(f"crop box size must be positive, got {size}")
     s = out_size / size
-    return np.array([[s, 0.0, -s * (cx - 0.5 * size)], [0.0, s, -s * (cy - 0.5 * size)]])
+    if angle == 0.0:
+        return np.array([[s, 0.0, -s * (cx - 0.5 * size)], [0.0, s, -s * (cy - 0.5 * size)]])
+    c, n = s * np.cos(angle), s * np.sin(angle)
+    A = np.array([[c, -n], [n, c]])
+    return np.hstack([A, (0.5 * out_size - A @ np.array([cx, cy]))[:, None]])
+
+
+def rotation_about_ray(K: np.ndarray, uv: np.ndarray, angle: float | np.ndarray) -> np.ndarray:
+    """Camera-frame rotations by `angle` [rad] about the rays through pixels `uv`.
+
+    Turning a crop's content by `angle` about its centre (`crop_matrix`) shows the network what
+    a camera rolled about the ray through that centre would see, up to the perspective of an
+    off-axis crop: a pose read off the turned crop is this rotation times the frame's pose.
+
+    Args:
+        K: (3, 3) or (N, 3, 3) camera matrices [px]; uv: (N, 2) pixels [px]; angle: scalar or
+            (N,) [rad].
+
+    Returns:
+        (N, 3, 3) rotations (Rodrigues' formula about the unit rays).
+    """
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    d = (np.linalg.inv(np.asarray(K, np.float64)) @ np.c_[uv, np.ones(len(uv))][..., None])[..., 0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    z = np.zeros(len(d))
+    W = np.stack([z, -d[:, 2], d[:, 1], d[:, 2], z, -d[:, 0], -d[:, 1], d[:, 0], z], axis=1).reshape(-1, 3, 3)
+    a = np.broadcast_to(np.asarray(angle, np.float64), (len(d),))[:, None, None]
+    return np.eye(3) + np.sin(a) * W + (1.0 - np.cos(a)) * (W @ W)
 
 
 def _check_mode(mode: str) -> None:

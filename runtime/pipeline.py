@@ -92,7 +92,8 @@ class PosePipeline:
             each frame must carry its own K (synthetic sources) and is not undistorted.
         undistort: undistort each crop (and `last_image`); skip for already rectified images.
         test_time_crops: crops per box whose poses are averaged (`runtime.test_time_crops`):
-            1 (the default) or 5, for more accuracy at 5x the inference.
+            1 (the default), 4 (the box turned by right angles) or 5 (shifted), for more
+            accuracy at N x the inference.
 
     Attributes:
         stats: running timings.

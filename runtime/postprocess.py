@@ -18,7 +18,7 @@ from runtime.box_fit import refine_batch
 from runtime.geometry import decode_pose
 from runtime.metadata import ModelMetadata, depth_coefficients
 from runtime.paint_check import resolve_batch
-from runtime.test_time_crops import check_count, combine_poses
+from runtime.test_time_crops import check_count, combine_poses, unturn
 
 
 class Detection(NamedTuple):
@@ -155,7 +155,7 @@ def decode_outputs(
     nominal = np.arange(B) * n
     reasons = [_reason(finite[i], degenerate[i], t[i]) for i in nominal]
     if n > 1:
-        R, t = combine_poses(R, t, n)
+        R, t = combine_poses(*unturn(R, t, K, squares, n), n)
         reasons = ["" if np.all(np.isfinite(t[b])) else r for b, r in enumerate(reasons)]
         squares, outputs = squares[nominal], outputs[nominal]
         crops = None if crops is None else crops[nominal]  # (one crop: no copy on the hot path)

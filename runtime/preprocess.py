@@ -27,7 +27,7 @@ from runtime.errors import PoselectrError
 from runtime.geometry import crop_matrix, square_box
 from runtime.intrinsics import CameraIntrinsics
 from runtime.metadata import ModelMetadata
-from runtime.test_time_crops import shifted_squares
+from runtime.test_time_crops import crop_angles, shifted_squares
 
 log = logging.getLogger(__name__)
 
@@ -159,9 +159,10 @@ class Undistorter:
                 cam.K, cam.dist, None, cam.K, (w, h), cv2.CV_16SC2)
         return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
-    def crop(self, image: np.ndarray, square: np.ndarray, size: int) -> np.ndarray:
+    def crop(self, image: np.ndarray, square: np.ndarray, size: int, angle: float = 0.0) -> np.ndarray:
         """The `size` x `size` crop of the square box (cx, cy, side) [px] of the *undistorted*
-        frame, sampled from the distorted (H, W, 3) `image` in one remap.
+        frame, its content turned by `angle` [rad] (`geometry.crop_matrix`), sampled from the
+        distorted (H, W, 3) `image` in one remap.
 
         Equals ``crop(self(image), square, size)`` up to interpolation (one resampling instead of
         two): OpenCV builds the maps of an S x S image seen by the crop's camera, the crop
@@ -173,11 +174,14 @@ class Undistorter:
         h, w = image.shape[:2]
         cam = self._distorting(w, h)
         if cam is None:
-            return crop(image, square, size)
-        A = crop_matrix(square, size)
+            return crop(image, square, size, angle)
+        A = crop_matrix(square, size, angle)
         K_crop = np.vstack([A, [0.0, 0.0, 1.0]]) @ cam.K
         m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, K_crop, (size, size), cv2.CV_16SC2)
         out = cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if angle != 0.0:
+            out[~_inside_frame(A, size, w, h)] = 0
+            return out
         # the frame [-0.5, W - 0.5] x [-0.5, H - 0.5] is an axis-aligned rectangle in the crop
         lo = np.ceil(A[:, 2] + A[0, 0] * -0.5).astype(int)
         hi = np.floor(A[:, 2] + A[0, 0] * (np.array([w, h]) - 0.5)).astype(int) + 1
@@ -218,13 +222,24 @@ def check_box(box: Sequence[float], width: int, height: int) -> Box:
     return (x, y, w, h)
 
 
-def crop(image: np.ndarray, square: np.ndarray, size: int) -> np.ndarray:
-    """Resample the square box `square` = (cx, cy, side) [px] of `image` to `size` x `size`.
+def _inside_frame(A: np.ndarray, size: int, width: int, height: int) -> np.ndarray:
+    """(size, size) bool: the crop pixels whose frame point under the inverse of the 2x3 crop
+    map `A` lies in the frame [-0.5, W - 0.5] x [-0.5, H - 0.5]."""
+    Ainv = cv2.invertAffineTransform(A)
+    g = np.arange(size, dtype=np.float64)
+    x = Ainv[0, 0] * g[None, :] + Ainv[0, 1] * g[:, None] + Ainv[0, 2]
+    y = Ainv[1, 0] * g[None, :] + Ainv[1, 1] * g[:, None] + Ainv[1, 2]
+    return (x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)
+
+
+def crop(image: np.ndarray, square: np.ndarray, size: int, angle: float = 0.0) -> np.ndarray:
+    """Resample the square box `square` = (cx, cy, side) [px] of `image` to `size` x `size`,
+    its content turned by `angle` [rad] about the centre (`geometry.crop_matrix`; 0 for training).
 
     Uses `geometry.crop_matrix`, the same map training crops with, so that decoding a crop's
     translation code sees the geometry the network was trained on.
     """
-    M = crop_matrix(square, size)
+    M = crop_matrix(square, size, angle)
     return cv2.warpAffine(
         image, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
     )
@@ -309,13 +324,15 @@ class Preprocessor:
             scale = self.metadata.crop_scale
             squares = [square_box(*check_box(b, w, h), scale) for b in boxes]
         squares = np.array(squares, dtype=np.float64).reshape(-1, 3)
+        angles = np.zeros(len(squares))
         if crops_per_box != 1:
             squares = shifted_squares(squares, crops_per_box)
+            angles = np.tile(crop_angles(crops_per_box), len(squares) // crops_per_box)
         S = self.size
         crops = np.empty((len(squares), S, S, 3), dtype=np.uint8)
         take = self.undistorter.crop if self.undistorter is not None else crop
         for i, sq in enumerate(squares):
-            crops[i] = take(image, sq, S)
+            crops[i] = take(image, sq, S, float(angles[i]))
         return self.normalize(crops), squares
 
     def __call__(

@@ -4,11 +4,15 @@ Where a box happens to cut, and at which sub-cell phase of the feature grid the 
 moves the network's estimate a little; crops shifted by a few percent of the box see the same
 object at other phases, and their mean pose is better than any one of them (the edge model, 5
 crops: +2.6 points of ADD(-S) 0.1d on the validation gate crops, +2.4 on the test split,
-docs/RESULTS.md). The box refinement is what turns the averaged, better rotation into a better
-depth, so boxes the tracker made (which it does not refine by) gain nothing. It costs one
-inference per crop, so it is an option (`--test-time-crops N`), not the default.
+docs/RESULTS.md). Crops turned by right angles about their centre show the network the object
+as a camera rolled about the crop's ray would see it: views as far apart as the network's
+rotation errors allow, each pose turned back (`unturn`) before the mean; no pixel is
+interpolated twice or cut off by the turn, and they gain more than the shifts. The box
+refinement is what turns the averaged, better rotation into a better depth, so boxes the
+tracker made (which it does not refine by) gain little. It costs one inference per crop, so it
+is an option (`--test-time-crops N`), not the default.
 
-The crops of detection b are rows b * N .. b * N + N - 1 of a batch, the nominal square first,
+The crops of detection b are rows b * N .. b * N + N - 1 of a batch, the nominal crop first,
 so the decoders can take the nominal crop's square and image for what follows the average (the
 box refinement, the paint check).
 """
@@ -19,13 +23,21 @@ import numpy as np
 
 from runtime.arg_types import TEST_TIME_CROPS
 from runtime.errors import PoselectrError
-from runtime.geometry import project_to_so3
+from runtime.geometry import project_to_so3, rotation_about_ray
 
-# (x, y) shift of the square's centre [fraction of its side]: the nominal crop and the four
-# diagonals, a pattern fixed before it was scored (benchmarks/test_time_crops.py)
-SHIFTS: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.06, 0.06), (-0.06, -0.06), (0.06, -0.06), (-0.06, 0.06))
+# (x, y shift of the square's centre [fraction of its side], turn of its content [deg]) of
+# each crop, the nominal crop first; patterns fixed before they were scored
+# (benchmarks/test_time_crops.py, docs/RESULTS.md)
+_SHIFTS = ((0.06, 0.06, 0.0), (-0.06, -0.06, 0.0), (0.06, -0.06, 0.0), (-0.06, 0.06, 0.0))
+_TURNS = ((0.0, 0.0, 90.0), (0.0, 0.0, 180.0), (0.0, 0.0, -90.0))
+NOMINAL = (0.0, 0.0, 0.0)
+PATTERNS: dict[int, tuple[tuple[float, float, float], ...]] = {
+    1: (NOMINAL,),
+    4: (NOMINAL, *_TURNS),  # the box turned by 0, 90, 180 and 270 deg
+    5: (NOMINAL, *_SHIFTS),  # the box and its four diagonal shifts
+}
 CHOICES = TEST_TIME_CROPS
-assert CHOICES == (1, len(SHIFTS))
+assert CHOICES == tuple(sorted(PATTERNS)) and all(len(v) == k for k, v in PATTERNS.items())
 
 
 def check_count(n: int) -> int:
@@ -38,13 +50,48 @@ def check_count(n: int) -> int:
 
 
 def shifted_squares(squares: np.ndarray, n: int) -> np.ndarray:
-    """(B * n, 3) square boxes (cx, cy, side) [px]: each of `squares` (B, 3) followed by its
-    first n - 1 shifted copies (`SHIFTS`)."""
+    """(B * n, 3) square boxes (cx, cy, side) [px]: each of `squares` (B, 3) followed by the
+    other n - 1 squares of its pattern (`PATTERNS[n]`; a turned crop keeps its box)."""
     squares = np.asarray(squares, np.float64).reshape(-1, 3)
-    shifts = np.asarray(SHIFTS[:check_count(n)], np.float64)  # (n, 2)
+    shifts = np.asarray(PATTERNS[check_count(n)], np.float64)[:, :2]  # (n, 2)
     out = np.repeat(squares[:, None, :], n, axis=1)  # (B, n, 3)
     out[..., :2] += shifts[None] * squares[:, None, 2:3]
     return out.reshape(-1, 3)
+
+
+def crop_angles(n: int) -> np.ndarray:
+    """(n,) turns [rad] of the crops of one box under `PATTERNS[n]`, for `crop_matrix`."""
+    return np.deg2rad(np.asarray(PATTERNS[check_count(n)], np.float64)[:, 2])
+
+
+def unturn(R: np.ndarray, t: np.ndarray, K: np.ndarray, squares: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The poses read off turned crops, turned back into the frame's camera.
+
+    A crop whose content is turned by a about its centre shows what a camera rolled by a about
+    the ray through that centre sees (`geometry.rotation_about_ray`, Q): the pose decoded from
+    it is Q times the frame's, so the frame's is Q^T times it, rotation and translation alike.
+    Rows of the nominal and shifted crops pass unchanged; rows that are not poses stay NaN.
+
+    Args:
+        R: (B * n, 3, 3) decoded rotations; t: (B * n, 3) decoded translations [m].
+        K: (3, 3) or (B * n, 3, 3) camera matrices [px]; squares: (B * n, 3) (cx, cy, side) [px].
+        n: crops per box (`PATTERNS[n]`).
+
+    Returns:
+        (B * n, 3, 3) rotations and (B * n, 3) translations [m] in the frame's camera.
+    """
+    R = np.array(R, np.float64).reshape(-1, 3, 3)
+    t = np.array(t, np.float64).reshape(-1, 3)
+    angles = np.tile(crop_angles(n), len(R) // n)
+    turned = np.flatnonzero(angles != 0.0)
+    if len(turned):
+        K = np.asarray(K, np.float64)
+        K = K[turned] if K.ndim == 3 else K
+        Qt = np.swapaxes(rotation_about_ray(K, np.asarray(squares, np.float64).reshape(-1, 3)[turned, :2],
+                                            angles[turned]), 1, 2)
+        R[turned] = Qt @ R[turned]
+        t[turned] = (Qt @ t[turned][..., None])[..., 0]
+    return R, t
 
 
 def combine_poses(R: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
                                                          threads=args.threads, backend=args.backend, **common)
     else:
         summary, records, objects, title = evaluate_checkpoint(args.checkpoint, args.data, args.split, **common)
-    summary["test_time_crops"] = args.test_time_crops  # so a five-crop eval.json tells itself apart
+    summary["test_time_crops"] = args.test_time_crops  # so a multi-crop eval.json tells itself apart
     table = markdown_table(summary, f"{title} on {args.data.name}/{args.split}")
     print(table)
     if summary["mean"].get("missed"):

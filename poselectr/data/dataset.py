@@ -38,7 +38,7 @@ from poselectr.data.bop import BopReader, Detection, Instance, box_iou, load_det
 from runtime.errors import PoselectrError
 from runtime.geometry import TRANSLATION_MODES, encode_rotation, encode_translation, square_box
 from runtime.preprocess import crop as runtime_crop
-from runtime.test_time_crops import check_count, shifted_squares
+from runtime.test_time_crops import check_count, crop_angles, shifted_squares
 
 _log = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class PoseCropDataset(torch.utils.data.Dataset):
             indices agree across datasets); defaults to all objects of the dataset.
         scene_ids: restrict to these scenes.
         test_time_crops: N >= 1 crops per item for evaluation (`runtime.test_time_crops`): the
-            nominal crop is `image`, the N - 1 shifted ones `tta_image` (N - 1, 3, S, S) with
+            nominal crop is `image`, the N - 1 others (shifted or turned) `tta_image` (N - 1, 3, S, S) with
             their boxes `tta_box` (N - 1, 3); one image decode serves all N.
         seed: None draws fresh jitter every time; an int makes item i of epoch e reproducible
             (call `set_epoch` each epoch to vary it).
@@ -256,8 +256,9 @@ class PoseCropDataset(torch.utils.data.Dataset):
         extra = {}
         if self.test_time_crops > 1:
             boxes = shifted_squares(box[None], self.test_time_crops)[1:]
-            shifted = [cv2.cvtColor(runtime_crop(img, b, S), cv2.COLOR_BGR2RGB).astype(np.float32)
-                       * np.float32(1.0 / 255.0) for b in boxes]
+            angles = crop_angles(self.test_time_crops)[1:]
+            shifted = [cv2.cvtColor(runtime_crop(img, b, S, float(a)), cv2.COLOR_BGR2RGB).astype(np.float32)
+                       * np.float32(1.0 / 255.0) for b, a in zip(boxes, angles, strict=True)]
             extra = {"tta_image": torch.from_numpy(np.ascontiguousarray(
                          ((np.stack(shifted) - self._mean) * self._inv_std).transpose(0, 3, 1, 2))),
                      "tta_box": torch.from_numpy(boxes.astype(np.float32))}

@@ -79,6 +79,8 @@ def test_demo_with_test_time_crops_scores_one_pose_per_object(tmp_path, capsys):
     assert main(["demo", "--model", model, "--frames", "2", "--no-rerun", "--test-time-crops", "5"]) == 0
     out = capsys.readouterr().out
     assert "over 4 poses" in out and "2 frames, 20 crops" in out  # one pose of 5 crops per object
+    assert main(["demo", "--model", model, "--frames", "2", "--no-rerun", "--test-time-crops", "4"]) == 0
+    assert "over 4 poses" in capsys.readouterr().out  # four turned crops: one pose per object too
     with pytest.raises(SystemExit):  # a usage error, before anything runs
         main(["demo", "--model", model, "--no-rerun", "--test-time-crops", "3"])
-    assert "--test-time-crops: invalid choice: 3 (choose from 1, 5)" in capsys.readouterr().err
+    assert "--test-time-crops: invalid choice: 3 (choose from 1, 4, 5)" in capsys.readouterr().err

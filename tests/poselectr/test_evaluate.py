@@ -115,29 +115,43 @@ def test_exclude_selection_scores_exactly_the_crops_the_trainer_did_not_validate
         crops(exclude_selection=len(whole))
 
 
-def test_test_time_crops_average_the_poses_of_the_shifted_crops(small_bop):
+@pytest.mark.parametrize("n", [4, 5])
+def test_test_time_crops_average_the_poses_of_the_shifted_or_turned_crops(small_bop, n):
     from poselectr.evaluate import evaluation_set
     from runtime.geometry import decode_translation
+    from runtime.test_time_crops import combine_poses, unturn
 
-    objs = [ObjectInfo(i, n, 0.1, False, (-0.05,) * 3, (0.1,) * 3) for i, n in ((1, "block"), (2, "can"), (3, "ell"))]
+    objs = [ObjectInfo(i, name, 0.1, False, (-0.05,) * 3, (0.1,) * 3)
+            for i, name in ((1, "block"), (2, "can"), (3, "ell"))]
     fed = []
 
-    def predictor(images, index, geometry):  # each crop's own code, from its pixels
+    def predictor(images, index, geometry):  # each crop's own pose, from its pixels
         fed.append(len(images))
         codes = np.stack([images.mean(axis=(1, 2, 3)) * 0.01, images[:, 0].mean(axis=(1, 2)) * 0.01,
                           np.ones(len(images))], axis=1)
-        return np.concatenate([np.tile(np.eye(3).reshape(9), (len(images), 1)), codes], axis=1).astype(np.float32)
+        a = images[:, :, :8].mean(axis=(1, 2, 3))  # the top rows: a turn shows other pixels there
+        c, s_ = np.cos(a), np.sin(a)
+        z, o = np.zeros_like(a), np.ones_like(a)
+        rot = np.stack([c, -s_, z, s_, c, z, z, z, o], axis=1)
+        return np.concatenate([rot, codes], axis=1).astype(np.float32)
 
     one = evaluation_set(small_bop, "test", objs, 64, "site", "egocentric", limit=6)
-    five = evaluation_set(small_bop, "test", objs, 64, "site", "egocentric", limit=6, test_time_crops=5)
-    r1, r5 = one.predict(predictor, batch_size=4), five.predict(predictor, batch_size=4)
-    assert fed[-2:] == [20, 10]  # 6 instances x 5 crops, in batches of 4 instances
-    for b, (a, e) in enumerate(zip(r1, r5)):
-        item = five.dataset[b]
+    many = evaluation_set(small_bop, "test", objs, 64, "site", "egocentric", limit=6, test_time_crops=n)
+    r1, rn = one.predict(predictor, batch_size=4), many.predict(predictor, batch_size=4)
+    assert fed[-2:] == [4 * n, 2 * n]  # 6 instances x n crops, in batches of 4 instances
+    for b, (a, e) in enumerate(zip(r1, rn)):
+        item = many.dataset[b]
         images = np.concatenate([item["image"].numpy()[None], item["tta_image"].numpy()])
         boxes = np.concatenate([item["box"].numpy()[None], item["tta_box"].numpy()])
         out = predictor(images, None, None)
-        ts = decode_translation(out[:, 9:], np.broadcast_to(item["K"].numpy(), (5, 3, 3)), boxes, "site")
-        z = np.exp(np.log(ts[:, 2]).mean())
-        np.testing.assert_allclose(e.t_est, np.append((ts[:, :2] / ts[:, 2:]).mean(axis=0) * z, z), rtol=1e-5)
+        Ks = np.broadcast_to(item["K"].numpy(), (n, 3, 3))
+        ts = decode_translation(out[:, 9:], Ks, boxes, "site")
+        Rs, ts = unturn(out[:, :9].reshape(n, 3, 3), ts, Ks, boxes, n)  # turned crops: turned back
+        if n == 5:
+            z = np.exp(np.log(ts[:, 2]).mean())
+            np.testing.assert_allclose(e.t_est, np.append((ts[:, :2] / ts[:, 2:]).mean(axis=0) * z, z), rtol=1e-5)
+        R_mean, t_mean = combine_poses(Rs, ts, n)
+        np.testing.assert_allclose(e.t_est, t_mean[0], rtol=1e-5)
+        np.testing.assert_allclose(e.R_est, R_mean[0], atol=1e-5)
+        np.testing.assert_allclose(a.R_est, out[0, :9].reshape(3, 3), atol=1e-5)  # one crop: the nominal's
         np.testing.assert_allclose(a.t_est, ts[0], rtol=1e-5)  # one crop: the nominal's pose

@@ -28,7 +28,7 @@ def test_types_keep_the_good_values_and_refuse_the_bad(kind, good, bad):
     (["eval", "--checkpoint", "x.pt", "--data", "d", "--batch-size", "0"], "--batch-size"),
     (["parity", "--checkpoint", "x.pt", "--data", "d", "--threads", "-2"], "--threads"),
     (["run", "--model", "m.onnx", "--source", "0", "--read-timeout", "inf"], "--read-timeout"),
-    (["run", "--model", "m.onnx", "--source", "0", "--test-time-crops", "4"], "--test-time-crops"),
+    (["run", "--model", "m.onnx", "--source", "0", "--test-time-crops", "3"], "--test-time-crops"),
     (["eval", "--checkpoint", "x.pt", "--data", "d", "--test-time-crops", "0"], "--test-time-crops"),
 ])
 def test_bad_numbers_are_refused_when_parsed(argv, flag, capsys):

@@ -170,6 +170,28 @@ def test_crops_are_undistorted_alone_as_the_whole_frame_would_be(helpers):
     assert list(und._maps) == [(640, 480)]  # crops build no whole-frame tables of their own
 
 
+def test_turned_crops_are_undistorted_alone_as_the_whole_frame_would_be():
+    """A turned test-time crop (`--test-time-crops 4`) from the distorted frame equals the
+    turned crop of the undistorted frame, black where it reaches past the frame (the black is
+    masked through the turn, not as an axis-aligned band)."""
+    cam = CameraIntrinsics(K=K, dist=np.array([-0.3, 0.1, 0.001, -0.002, 0.0]), width=640, height=480)
+    rng = np.random.default_rng(0)
+    frame = np.maximum(cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (0, 0), 4.0), 1)
+    und = Undistorter(cam)
+    whole = und(frame)
+    for sq in (np.array([420.0, 140.0, 150.0]), np.array([610.0, 30.0, 120.0])):
+        for angle in (np.pi / 2, np.pi, -np.pi / 2):
+            a = und.crop(frame, sq, 64, angle).astype(int)
+            b = crop(whole, sq, 64, angle).astype(int)
+            both = (a > 0) & (b > 0)
+            assert np.abs(a - b)[both].mean() < 0.5 and np.abs(a - b)[both].max() <= 3
+            assert ((a == 0) == (b == 0)).mean() > 0.97
+    # the corner crop reaches past the top-right corner: which crop side is black turns with it
+    plain, turned = und.crop(frame, sq, 64), und.crop(frame, sq, 64, np.pi / 2)
+    assert (plain[:8] == 0).all() and not (plain[-8:] == 0).all()  # above the frame: the top rows
+    assert (turned[:, -8:] == 0).all() and not (turned[:, :8] == 0).all()  # turned: the right side
+
+
 def test_half_size_crops_are_undistorted_with_the_half_size_camera():
     """A camera calibrated at 640x480 filming 320x240: the crop path scales K as the
     whole-frame path does (a crop built with the full-size K lands pixels off)."""

@@ -1,15 +1,16 @@
-"""Test-time crops: shifted squares, the averaged pose, and the decoders and pipeline using them."""
+"""Test-time crops: shifted and turned squares, the averaged pose, and the decoders and pipeline using them."""
 
 import numpy as np
 import pytest
 
 from runtime.errors import PoselectrError
-from runtime.geometry import decode_translation
+from runtime.geometry import crop_matrix, decode_translation, encode_rotation, encode_translation, project_points
 from runtime.pipeline import PosePipeline
 from runtime.postprocess import Detection, decode_outputs
+from runtime.preprocess import crop
 from runtime.session import PoseSession
 from runtime.sources import Frame
-from runtime.test_time_crops import SHIFTS, check_count, combine_poses, shifted_squares
+from runtime.test_time_crops import PATTERNS, check_count, combine_poses, crop_angles, shifted_squares, unturn
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -27,11 +28,76 @@ def test_shifted_squares_follow_each_square_nominal_first():
         group = out[b * 5:(b + 1) * 5]
         np.testing.assert_allclose(group[0], sq)  # the nominal crop first
         np.testing.assert_allclose(group[:, 2], sq[2])  # same side
-        np.testing.assert_allclose(group[:, :2] - sq[:2], np.array(SHIFTS) * sq[2])
+        np.testing.assert_allclose(group[:, :2] - sq[:2], np.array(PATTERNS[5])[:, :2] * sq[2])
     np.testing.assert_allclose(shifted_squares(squares, 1), squares)
+    np.testing.assert_allclose(shifted_squares(squares, 4), np.repeat(squares, 4, axis=0))  # turns keep the box
+    np.testing.assert_allclose(crop_angles(4), np.deg2rad([0.0, 90.0, 180.0, -90.0]))
+    np.testing.assert_allclose(crop_angles(5), 0.0)
     for bad in (3, 5.0, True, "5"):
-        with pytest.raises(PoselectrError, match=r"test-time crops \(--test-time-crops\) must be one of 1, 5"):
+        with pytest.raises(PoselectrError, match=r"test-time crops \(--test-time-crops\) must be one of 1, 4, 5"):
             check_count(bad)
+
+
+POINTS = np.array([[0.03, 0.0, 0.0], [0.0, 0.04, 0.0], [0.0, 0.0, 0.05], [-0.02, -0.03, 0.01]])
+
+
+@pytest.mark.parametrize("centre, tol", [((320.0, 240.0), 1e-9), ((420.0, 170.0), 2.0)])
+def test_a_turned_crop_shows_what_a_camera_rolled_about_its_ray_sees(helpers, centre, tol):
+    """The object seen in a crop turned by a lands where the plain crop puts the object under
+    Q(a) times its pose (Q the roll about the crop's ray): exactly on the optical axis, within 2
+    crop pixels (of 128) at 14 deg off it, where perspective stretches the object radially and
+    the turn carries that stretch across (a roll the other way is 100 px off). So a pose read
+    off the turned crop is Q times the frame's, and `unturn` takes Q back off."""
+    R, t = helpers.rotation(0.4, -0.2, 0.7), np.r_[(np.array(centre) - K[:2, 2]) / 500.0 * 0.6, 0.6]
+    square = np.array([*centre, 80.0])
+    rolled_poses = []
+    for k, a in enumerate(crop_angles(4)):
+        seen = (crop_matrix(square, 128, a) @ np.c_[project_points(POINTS, R, t, K), np.ones(4)].T).T
+        Q = _roll(square[:2], a)  # the pose the turned crop shows: what unturn maps back
+        rolled = (crop_matrix(square, 128) @ np.c_[project_points(POINTS, Q @ R, Q @ t, K), np.ones(4)].T).T
+        assert np.abs(seen - rolled).max() < tol, k
+        rolled_poses.append((Q @ R, Q @ t))
+    Rb, tb = unturn(np.array([p[0] for p in rolled_poses]), np.array([p[1] for p in rolled_poses]), K,
+                    shifted_squares(square[None], 4), 4)
+    np.testing.assert_allclose(Rb, np.repeat(R[None], 4, axis=0), atol=1e-12)
+    np.testing.assert_allclose(tb, np.repeat(t[None], 4, axis=0), atol=1e-12)
+
+
+def _roll(uv, angle: float) -> np.ndarray:
+    """The camera roll about the ray through pixel uv, written out (Rodrigues, by hand)."""
+    d = np.linalg.solve(K, np.r_[uv, 1.0])
+    d /= np.linalg.norm(d)
+    W = np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * W + (1 - np.cos(angle)) * W @ W
+
+
+def test_decode_outputs_turns_each_turned_crops_pose_back_before_the_mean(helpers):
+    """Four crops whose outputs are what each turned crop shows (the pose under its roll):
+    the detection's pose is the frame's, not a mean of four different rotations."""
+    meta = helpers.make_metadata(obj_ids=(1,))
+    R, t = helpers.rotation(0.3, 0.5, -0.4), np.array([0.12, -0.05, 0.7])
+    square = np.r_[project_points(np.zeros((1, 3)), R, t, K)[0] + [4.0, -3.0], 90.0]
+    squares = shifted_squares(square[None], 4)
+    rows = []
+    for a in crop_angles(4):
+        Q = _roll(square[:2], a)
+        rot = encode_rotation(Q @ R, Q @ t, meta.rotation).reshape(9)
+        rows.append(np.r_[rot, encode_translation(Q @ t, K, square, meta.translation)])
+    pose = decode_outputs(np.array(rows), [Detection(1, None)], squares, K, meta, crops_per_detection=4)[0]
+    np.testing.assert_allclose(pose.R, R, atol=1e-9)
+    np.testing.assert_allclose(pose.t, t, atol=1e-9)
+
+
+def test_turned_crops_are_the_frames_pixels_turned():
+    """A 90-deg turn moves the crop's pixels as a rotation of the sampling grid about the crop
+    centre: a dot right of the box centre lands below the crop centre (x towards y)."""
+    image = np.zeros((240, 320, 3), np.uint8)
+    image[118:123, 178:183] = 255  # a dot 40 px right of (140, 120)
+    square = np.array([140.5, 120.5, 128.0])  # on pixel centres, so the dot's centre is one
+    plain, turned = crop(image, square, 128, 0.0), crop(image, square, 128, np.pi / 2)
+    for img, want in ((plain, (104.0, 64.0)), (turned, (64.0, 104.0))):
+        ys, xs = np.nonzero(img[..., 0] > 128)
+        np.testing.assert_allclose((xs.mean(), ys.mean()), want, atol=0.6)
 
 
 def test_the_mean_pose_is_the_chordal_mean_and_the_mean_ray_at_the_geometric_depth():
@@ -120,8 +186,28 @@ def test_the_pipeline_feeds_five_crops_per_box_and_returns_one_pose_each(model_f
         assert b.crop == a.crop
         assert not np.allclose(b.t, a.t)  # shifted crops decode to other translations, averaged
         np.testing.assert_allclose(b.t, e.t)
-    with pytest.raises(PoselectrError, match="must be one of 1, 5, got 2"):
+    with pytest.raises(PoselectrError, match="must be one of 1, 4, 5, got 2"):
         PosePipeline(session, test_time_crops=2)
+
+
+def test_the_pipeline_feeds_four_turned_crops_per_box(model_factory, helpers):
+    meta = helpers.make_metadata(obj_ids=(1, 2))
+    table = np.array([np.concatenate([helpers.rotation(0.1, 0.2, 0.3).reshape(9), np.zeros(3)])] * 2)
+    session = PoseSession(model_factory(table, meta, kind="probe"))
+    image = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    frame = Frame(image=image, index=0, timestamp=0.0, K=K)
+    pipe = PosePipeline(session, test_time_crops=4)
+    fed = []
+    infer = session.infer
+    session.infer = lambda batch, index, geometry=None: (fed.append(batch.copy()), infer(batch, index, geometry))[1]
+    poses = pipe.process(frame, [(1, (100, 100, 60, 40)), (2, (300, 200, 80, 80))])
+    assert len(poses) == 2 and all(p.valid for p in poses) and pipe.stats.crops == 8
+    batch = fed[0]
+    assert batch.shape == (8, 3, 32, 32)
+    square = np.array(poses[0].crop)
+    for k, a in enumerate(crop_angles(4)):  # the nominal square turned, not shifted
+        want = pipe.preprocessor.normalize(crop(image, square, 32, a)[None])[0]
+        np.testing.assert_allclose(batch[k], want, atol=1e-6)
 
 
 def test_whole_frame_crops_of_several_detections_are_each_detections_five(model_factory, helpers):

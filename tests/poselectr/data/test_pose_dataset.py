@@ -73,22 +73,24 @@ def test_crops_are_the_runtime_crops_pixel_for_pixel(tiny_root: Path) -> None:
 
 
 
-def test_test_time_crops_are_the_runtimes_five_crops(tiny_root: Path) -> None:
-    """`eval --test-time-crops 5` scores what `run --test-time-crops 5` feeds the network."""
+@pytest.mark.parametrize("n", [4, 5])
+def test_test_time_crops_are_the_runtimes_crops(tiny_root: Path, n: int) -> None:
+    """`eval --test-time-crops N` scores what `run --test-time-crops N` feeds the network
+    (4: the box turned; 5: shifted)."""
     import cv2
 
     from runtime.metadata import ModelMetadata, ObjectInfo
     from runtime.preprocess import Preprocessor
 
-    ds = PoseCropDataset(tiny_root, "train", input_size=64, min_visib=0.0, test_time_crops=5)
+    ds = PoseCropDataset(tiny_root, "train", input_size=64, min_visib=0.0, test_time_crops=n)
     meta = ModelMetadata(input_size=64, objects=(ObjectInfo(1, "x", 0.1, False, (0, 0, 0), (1, 1, 1)),))
     pre = Preprocessor(meta)
     for i in range(min(len(ds), 3)):
         inst = ds.instances[i]
         frame = cv2.imread(str(inst.rgb_path), cv2.IMREAD_COLOR)
-        batch, squares = pre.crop_boxes(pre.prepare_frame(frame), [tuple(float(v) for v in inst.bbox_visib)], 5)
+        batch, squares = pre.crop_boxes(pre.prepare_frame(frame), [tuple(float(v) for v in inst.bbox_visib)], n)
         item = ds[i]
-        assert item["tta_image"].shape == (4, 3, 64, 64)
+        assert item["tta_image"].shape == (n - 1, 3, 64, 64)
         np.testing.assert_allclose(squares[0], item["box"].numpy(), atol=1e-4)
         np.testing.assert_allclose(squares[1:], item["tta_box"].numpy(), atol=1e-4)
         np.testing.assert_allclose(batch[0], item["image"].numpy(), atol=1e-5)
