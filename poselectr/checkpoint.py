@@ -79,7 +79,22 @@ def model_from_checkpoint(path: str | Path, expect_preset: str | None = None):
     return model.eval(), cfg, ckpt
 
 
-def model_metadata(cfg: Config, objects, calibration_hash: str = "") -> ModelMetadata:
+def camera_roll_of(ckpt: dict) -> tuple[float, float] | None:
+    """The (lo, hi) camera roll [deg] of the views a checkpoint was trained on (recorded by
+    `poselectr train` from its data's `synth_info.json`), or None when it does not say."""
+    from runtime.metadata import camera_roll_range
+
+    value = ckpt.get("camera_roll")
+    if value is None:
+        return None
+    try:
+        return camera_roll_range(value)
+    except (TypeError, ValueError) as e:
+        raise PoselectrError(f"checkpoint camera_roll is malformed ({e}); retrain or drop the key") from None
+
+
+def model_metadata(cfg: Config, objects, calibration_hash: str = "",
+                   camera_roll: tuple[float, float] | None = None) -> ModelMetadata:
     """The runtime contract (`runtime.metadata.ModelMetadata`) of a model of `cfg` trained on
     `objects` (`runtime.metadata.ObjectInfo`, metres): what `poselectr export` writes into the
     model file, and what bench and the benchmarks feed their own exports."""
@@ -89,4 +104,4 @@ def model_metadata(cfg: Config, objects, calibration_hash: str = "") -> ModelMet
                          translation=cfg.model.translation, rotation=cfg.model.rotation,
                          preset=cfg.preset, variant=cfg.variant, crop_geometry=cfg.model.crop_geometry,
                          model_config=cfg.to_dict()["model"], calibration_hash=calibration_hash,
-                         version=__version__)
+                         camera_roll=camera_roll, version=__version__)

@@ -83,7 +83,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
           resume: bool = False, threads: int | None = None, checkpoint_every: int = 0,
           time_budget_s: float = 0.0, progress: bool = True,
           backbone_weights: str | Path | None = None,
-          symmetries: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> TrainResult:
+          symmetries: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+          camera_roll: tuple[float, float] | None = None) -> TrainResult:
     """Train `cfg` on `train_set`, validating on `val_set` after each epoch.
 
     Args:
@@ -101,6 +102,8 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             when nothing is left.
         backbone_weights: ImageNet weights to start the backbone from: a torchvision ResNet
             state dict, or for EfficientNet-Lite0 its .pth ("default": the installed wheel's).
+        camera_roll: (lo, hi) camera roll [deg] of the training views, recorded in the
+            checkpoints (`poselectr.checkpoint.camera_roll_of`; None: unknown, e.g. real data).
         symmetries: obj_id -> (R (S, 3, 3), t (S, 3) [m]) symmetry transforms for the `pm` loss
             (`poselectr.symmetry.symmetry_transforms`); None: no object is symmetric.
     """
@@ -227,6 +230,7 @@ def train(cfg: Config, train_set, val_set, objects, points, out_dir: str | Path,
             "scheduler": sched.state_dict(), "epoch": epoch, "step_in_epoch": step,
             "history": history, "best_metric": best, "stale_epochs": stale,
             "torch_rng": torch.get_rng_state(), "objects": [o.__dict__ for o in objects],
+            **({"camera_roll": list(camera_roll)} if camera_roll is not None else {}),
             "elapsed_s": spent_before + time.perf_counter() - t_start, "fresh_params": fresh,
             **({"ema": ema.state_dict()} if ema is not None else {}),
         }
@@ -413,8 +417,8 @@ def deployable(snapshot: dict) -> dict:
     """A checkpoint without optimizer/RNG state: what eval, export and users need (1/3 the size);
     `last.pt` keeps everything for --resume. With --ema its weights are the average (the ones
     validated), not the raw ones."""
-    keep = ("config", "model", "epoch", "history", "best_metric", "objects")
-    out = {k: snapshot[k] for k in keep}
+    keep = ("config", "model", "epoch", "history", "best_metric", "objects", "camera_roll")
+    out = {k: snapshot[k] for k in keep if k in snapshot}
     if "ema" in snapshot:
         out["model"] = snapshot["ema"]["model"]
     out["model"] = without_coordinate_head(out["model"])  # training-only

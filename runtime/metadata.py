@@ -33,8 +33,8 @@ METADATA_KEY = "poselectr"
 # the runtime") instead of silently decoding it without its correction.
 # Version 3 adds `ObjectInfo.box_fit`, written only by files that carry one, for the same reason;
 # version 4 `ObjectInfo.paint` and `spins` (`runtime.paint_check`).
-SCHEMA_VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+SCHEMA_VERSION = 5
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 INPUT_IMAGE = "image"
 INPUT_OBJECT = "obj_index"
 INPUT_GEOMETRY = "crop_geometry"
@@ -186,6 +186,14 @@ class ObjectInfo:
         ]
 
 
+def camera_roll_range(value) -> tuple[float, float]:
+    """(lo, hi) [deg] from two numbers with -180 <= lo <= hi <= 180 (ValueError otherwise)."""
+    lo, hi = (float(v) for v in value)
+    if not -180.0 <= lo <= hi <= 180.0:
+        raise ValueError(f"camera_roll must be (lo, hi) with -180 <= lo <= hi <= 180 deg, got {value!r}")
+    return (lo, hi)
+
+
 @dataclass(frozen=True)
 class ModelMetadata:
     """Everything the runtime needs to preprocess inputs and decode outputs."""
@@ -205,6 +213,10 @@ class ModelMetadata:
     calibration_hash: str = ""
     # the graph takes a third input, INPUT_GEOMETRY (a model trained with `--crop-geometry`)
     crop_geometry: bool = False
+    # (lo, hi) camera roll about the optical axis [deg] of the views the model was trained on;
+    # (-180, 180): every roll, so crops turned by right angles (`--test-time-crops 4`) show it
+    # views it knows; None: not recorded (real data, or files before it): no turned crops
+    camera_roll: tuple[float, float] | None = None
     version: str = ""
     # written as the oldest version that holds the file's contents (see SCHEMA_VERSION), so it is
     # not part of what the metadata says
@@ -222,11 +234,14 @@ class ModelMetadata:
         d = asdict(self)
         if not d["crop_geometry"]:
             del d["crop_geometry"]  # files of two-input models stay readable by runtimes before it
+        if d["camera_roll"] is None:
+            del d["camera_roll"]
         for o in d["objects"]:
             for key in ("depth_correction", "box_fit", "paint", "spins"):
                 if not o[key]:
                     del o[key]  # files without them stay byte-identical
-        d["schema_version"] = (4 if any(o.spins for o in self.objects)
+        d["schema_version"] = (5 if self.camera_roll is not None
+                               else 4 if any(o.spins for o in self.objects)
                                else 3 if any(o.box_fit for o in self.objects)
                                else 2 if any(o.depth_correction for o in self.objects) else 1)
         return json.dumps(d, sort_keys=True)
@@ -252,6 +267,8 @@ class ModelMetadata:
             objects = tuple(ObjectInfo.from_dict(o) for o in d.pop("objects"))
             for key in ("mean", "std"):
                 d[key] = tuple(d[key])
+            if d.get("camera_roll") is not None:
+                d["camera_roll"] = camera_roll_range(d["camera_roll"])
             return ModelMetadata(objects=objects, **d)
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             # int("x"), float("big"), a string where a list belongs...: all mean the same thing

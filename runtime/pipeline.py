@@ -15,7 +15,7 @@ from runtime.postprocess import Detection, Pose, decode_outputs
 from runtime.preprocess import Preprocessor
 from runtime.session import PoseSession
 from runtime.sources import Frame
-from runtime.test_time_crops import check_count
+from runtime.test_time_crops import check_turns
 
 STAGES = ("capture", "preprocess", "inference", "postprocess")
 
@@ -114,7 +114,7 @@ class PosePipeline:
         undistort: bool = True,
         test_time_crops: int = 1,
     ) -> None:
-        self.test_time_crops = check_count(test_time_crops)
+        self.test_time_crops = check_turns(test_time_crops, session.metadata.camera_roll)
         self.session = session
         self.metadata = session.metadata
         self.intrinsics = intrinsics

@@ -49,6 +49,33 @@ def check_count(n: int) -> int:
     return int(n)
 
 
+def check_turns(n: int, camera_roll: tuple[float, float] | None, model: str = "the model") -> int:
+    """`n` if its pattern's turned crops show `model` views it was trained on: a model trained
+    on every camera roll (`camera_roll` (-180, 180) [deg], recorded at training and carried
+    by the checkpoint and the exported file); a one-line `PoselectrError` otherwise.
+
+    A model trained on upright views (LM-O's: the camera rolled +-30 deg) has never seen an
+    object upside down: turned crops took the LM-O model from 48.8 to 14.2% on validation.
+    """
+    n = check_count(n)
+    turns = np.abs(crop_angles(n))
+    if not turns.any():
+        return n
+    lo, hi = camera_roll if camera_roll is not None else (None, None)
+    if lo is not None and lo <= -180.0 + ROLL_SLACK and hi >= 180.0 - ROLL_SLACK:
+        return n
+    seen = ("does not record the camera rolls it was trained on" if lo is None
+            else f"was trained on camera rolls of {lo:g} .. {hi:g} deg only")
+    raise PoselectrError(f"--test-time-crops {n} turns crops by up to {np.degrees(turns.max()):g} deg, but "
+                         f"{model} {seen}: turned crops would show it views it has never seen; use "
+                         "--test-time-crops 5 (shifted crops), or a model trained on every roll (renders "
+                         "with uniform rotations, as `poselectr synth --preset benchmark` draws them)")
+
+
+# a roll range this close to the full circle counts as all of it [deg]
+ROLL_SLACK = 1.0
+
+
 def shifted_squares(squares: np.ndarray, n: int) -> np.ndarray:
     """(B * n, 3) square boxes (cx, cy, side) [px]: each of `squares` (B, 3) followed by the
     other n - 1 squares of its pattern (`PATTERNS[n]`; a turned crop keeps its box)."""

@@ -718,6 +718,22 @@ MUTANTS: list[Mutant] = [
         "the crop turns about a point a pixel off its centre",
     ),
     Mutant(
+        "tta-turns-for-any-model",
+        "runtime/test_time_crops.py",
+        "    if lo is not None and lo <= -180.0 + ROLL_SLACK and hi >= 180.0 - ROLL_SLACK:",
+        "    if True:",
+        ["tests/runtime/test_test_time_crops.py"],
+        "turned crops fed to a model trained on upright views (LM-O: 48.8 -> 14.2%)",
+    ),
+    Mutant(
+        "camera-roll-not-recorded",
+        "poselectr/train.py",
+        '    keep = ("config", "model", "epoch", "history", "best_metric", "objects", "camera_roll")',
+        '    keep = ("config", "model", "epoch", "history", "best_metric", "objects")',
+        ["tests/poselectr/test_train.py::test_train_writes_checkpoints_log_and_curves"],
+        "best.pt forgets the views it was trained on, so its exports refuse turned crops",
+    ),
+    Mutant(
         "box-fit-single-solve",
         "runtime/box_fit.py",
         "ITERATIONS = 4 ",

@@ -171,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import asdict, replace
 
     from export.onnx_export import export_onnx
-    from poselectr.checkpoint import model_from_checkpoint, model_metadata
+    from poselectr.checkpoint import camera_roll_of, model_from_checkpoint, model_metadata
     from poselectr.data.outline import with_outlines
     from poselectr.evaluate import objects_from_checkpoint
     from runtime.model_file import atomic_write_bytes, read_metadata, set_metadata, write_model
@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     objects = objects_from_checkpoint(ckpt)
     if args.models is not None:
         objects = with_outlines(objects, args.models)
-    meta = model_metadata(cfg, objects)
+    meta = model_metadata(cfg, objects, camera_roll=camera_roll_of(ckpt))
     calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
              if args.calib is not None else None)
     if args.int8 and meta.crop_geometry and calib[3] is None:

@@ -57,14 +57,16 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     import torch
 
     from export.parity import run_parity
-    from poselectr.checkpoint import model_from_checkpoint
+    from poselectr.checkpoint import camera_roll_of, model_from_checkpoint
     from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
     from runtime.errors import PoselectrError
     from runtime.metadata import same_depth_correction
     from runtime.session import open_session
+    from runtime.test_time_crops import check_turns
 
     torch.set_num_threads(threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
+    check_turns(test_time_crops, camera_roll_of(ckpt), str(checkpoint))
     objects = objects_from_checkpoint(ckpt)
     backends = {"pytorch": torch_predictor(model)}
     tag = "" if backend == "onnxruntime" else f"{backend}_"
@@ -84,6 +86,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
         if sess.metadata.rotation != cfg.model.rotation:
             raise PoselectrError(f"{path} decodes {sess.metadata.rotation} rotations but {checkpoint} "
                                  f"predicts {cfg.model.rotation} ones; re-export it from the checkpoint")
+        check_turns(test_time_crops, sess.metadata.camera_roll, str(path))
         backends[name] = sess.infer
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,

@@ -40,10 +40,12 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
                         batch_size: int = 64, k: float = 0.1, targets=None, detections=None,
                         exclude_selection: int = 0, test_time_crops: int = 1):
     """(summary, records, objects, title) of a checkpoint on a split (fp32 PyTorch)."""
-    from poselectr.checkpoint import model_from_checkpoint
+    from poselectr.checkpoint import camera_roll_of, model_from_checkpoint
     from poselectr.evaluate import evaluation_set, objects_from_checkpoint, torch_predictor
+    from runtime.test_time_crops import check_turns
 
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
+    check_turns(test_time_crops, camera_roll_of(ckpt), str(checkpoint))
     objects = objects_from_checkpoint(ckpt)
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
@@ -60,9 +62,11 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
     on `backend` (onnxruntime or openvino)."""
     from poselectr.evaluate import evaluation_set
     from runtime.session import open_session
+    from runtime.test_time_crops import check_turns
 
     sess = open_session(path, backend, threads=threads)
     meta = sess.metadata
+    check_turns(test_time_crops, meta.camera_roll, str(path))
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
                            limit=limit, targets=targets, detections=detections,
                            exclude_selection=exclude_selection, test_time_crops=test_time_crops)

@@ -161,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
               "is not biased by the off-axis angle here (refit with --box-weight 0 to tell which), "
               "or the root holds too few crops", file=sys.stderr)
     # the model users get (an --ema last.pt's average), not a training state to resume
-    payload = {k: ckpt[k] for k in ("epoch", "history", "best_metric") if k in ckpt}
+    payload = {k: ckpt[k] for k in ("epoch", "history", "best_metric", "camera_roll") if k in ckpt}
     payload.update(config=ckpt["config"], model=model.state_dict(),
                    objects=[asdict(o) for o in fitted],
                    depth_fit={"data": str(args.data), "split": args.split, "crops": len(records),

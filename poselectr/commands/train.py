@@ -162,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
 
     from poselectr.data.bop import BopReader
     from poselectr.data.dataset import PoseCropDataset, fixed_subset
+    from poselectr.data.online import training_camera_roll
     from poselectr.symmetry import symmetry_transforms
     from poselectr.train import train
     from runtime.errors import PoselectrError
@@ -244,7 +245,8 @@ def run(args: argparse.Namespace) -> int:
     result = train(cfg, train_set, val_set, objects, {i: reader.model_points(i, n=1000) for i in obj_ids}, args.out,
                    resume=args.resume, threads=args.threads or None,
                    checkpoint_every=args.checkpoint_every, time_budget_s=args.time_budget * 60.0,
-                   progress=not args.no_progress, backbone_weights=weights, symmetries=symmetries)
+                   progress=not args.no_progress, backbone_weights=weights, symmetries=symmetries,
+                   camera_roll=training_camera_roll(args.data))
     print(f"{best_summary(result.best_metric, result.history, result.epochs_run)}; checkpoints in {args.out}")
     return 0
 

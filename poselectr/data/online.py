@@ -78,6 +78,16 @@ def scene_distribution(root: str | Path) -> tuple[SceneParams, np.ndarray, int, 
     return params, np.array(cfg["K"], dtype=np.float64), int(cfg["width"]), int(cfg["height"]), int(per_image)
 
 
+def training_camera_roll(root: str | Path) -> tuple[float, float] | None:
+    """(lo, hi) camera roll [deg] of the views rendered for `root` (its synth_info.json):
+    (-180, 180) for uniform rotations, the roll range for upright views; None for a root the
+    engine did not render (real data: its rolls are whatever the photographer held)."""
+    if not (Path(root) / "synth_info.json").is_file():
+        return None
+    params = scene_distribution(root)[0]
+    return (-180.0, 180.0) if params.view == "uniform" else tuple(float(v) for v in params.roll_range)
+
+
 class OnlineCropDataset(torch.utils.data.Dataset):
     """`length` training crops per epoch from freshly drawn and rendered scenes.
 

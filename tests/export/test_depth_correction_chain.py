@@ -86,7 +86,9 @@ def test_the_exported_files_decode_with_the_correction_and_parity_refuses_a_stal
 
     want = [o.depth_correction for o in objects_from_checkpoint(load_checkpoint(fitted))]
     boxes = [(o.box_fit, o.outline) for o in objects_from_checkpoint(load_checkpoint(fitted))]
+    assert load_checkpoint(fitted)["camera_roll"] == [-180.0, 180.0]  # trained on uniform views, kept by the fit
     for f in (onnx, onnx.with_name("fitted.int8.onnx")):
+        assert PoseSession(f).metadata.camera_roll == (-180.0, 180.0)  # carried into both files
         assert [o.depth_correction for o in PoseSession(f).metadata.objects] == want
         assert [(o.box_fit, o.outline) for o in PoseSession(f).metadata.objects] == boxes
     pt = _eval("--checkpoint", fitted, small_bop, tmp_path / "pt")

@@ -12,14 +12,14 @@ from poselectr.models import build_model
 from runtime.metadata import ModelMetadata, ObjectInfo
 
 
-def _model(tmp_path, names):
+def _model(tmp_path, names, camera_roll=None):
     cfg = make_config("edge", num_objects=len(names))
     torch.manual_seed(0)
     objects = tuple(ObjectInfo(i + 1, n, 0.1, False, (-0.05,) * 3, (0.1,) * 3)
                     for i, n in enumerate(names))
     path = tmp_path / "m.onnx"
-    export_onnx(build_model(cfg.model).eval(), ModelMetadata(input_size=128, objects=objects), path,
-                dynamic_batch=True)
+    export_onnx(build_model(cfg.model).eval(),
+                ModelMetadata(input_size=128, objects=objects, camera_roll=camera_roll), path, dynamic_batch=True)
     return path
 
 
@@ -79,7 +79,10 @@ def test_demo_with_test_time_crops_scores_one_pose_per_object(tmp_path, capsys):
     assert main(["demo", "--model", model, "--frames", "2", "--no-rerun", "--test-time-crops", "5"]) == 0
     out = capsys.readouterr().out
     assert "over 4 poses" in out and "2 frames, 20 crops" in out  # one pose of 5 crops per object
-    assert main(["demo", "--model", model, "--frames", "2", "--no-rerun", "--test-time-crops", "4"]) == 0
+    assert main(["demo", "--model", model, "--frames", "2", "--no-rerun", "--test-time-crops", "4"]) == 2
+    assert "does not record the camera rolls it was trained on" in capsys.readouterr().err
+    every_roll = str(_model(tmp_path, ["block", "can"], camera_roll=(-180.0, 180.0)))
+    assert main(["demo", "--model", every_roll, "--frames", "2", "--no-rerun", "--test-time-crops", "4"]) == 0
     assert "over 4 poses" in capsys.readouterr().out  # four turned crops: one pose per object too
     with pytest.raises(SystemExit):  # a usage error, before anything runs
         main(["demo", "--model", model, "--no-rerun", "--test-time-crops", "3"])

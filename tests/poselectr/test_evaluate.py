@@ -90,6 +90,23 @@ def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
     tta = json.loads((ev / "tta" / "eval.json").read_text())
     assert tta["test_time_crops"] == 5 and tta["mean"]["n"] == summary["mean"]["n"]
     assert "5 test-time crops" in capsys.readouterr().out
+    # turned crops: the checkpoint says it was trained on every roll (small_bop's uniform views);
+    # one that does not say is refused before anything is scored
+    from poselectr.checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(out / "full" / "last.pt")
+    assert ck["camera_roll"] == [-180.0, 180.0]
+    assert main(["eval", "--checkpoint", str(out / "full" / "last.pt"), "--data", str(small_bop),
+                 "--out", str(ev / "turns"), "--test-time-crops", "4", "--batch-size", "3"]) == 0
+    assert json.loads((ev / "turns" / "eval.json").read_text())["test_time_crops"] == 4
+    del ck["camera_roll"], ck["format"], ck["config_obj"]
+    save_checkpoint(ev / "unknown.pt", ck)
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(ev / "unknown.pt"), "--data", str(small_bop),
+                 "--out", str(ev / "refused"), "--test-time-crops", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown.pt does not record the camera rolls it was trained on" in err and "--test-time-crops 5" in err
+    assert not (ev / "refused").exists()
 
 
 def test_exclude_selection_scores_exactly_the_crops_the_trainer_did_not_validate_on(small_bop):

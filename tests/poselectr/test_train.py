@@ -39,6 +39,7 @@ def test_train_writes_checkpoints_log_and_curves(small_bop, tmp_path, capsys):
     assert (out / "curves.png").stat().st_size > 1000
     model, cfg, ckpt = model_from_checkpoint(out / "best.pt")
     assert cfg.model.num_objects == 3 and [o["obj_id"] for o in ckpt["objects"]] == [1, 2, 3]
+    assert ckpt["camera_roll"] == [-180.0, 180.0]  # small_bop's renders: uniform rotations
     assert not list(out.glob(".*.tmp"))  # no temporary files left behind
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -147,6 +148,14 @@ def test_each_object_decodes_with_its_own_depth_correction(helpers):
     # a corrected file is schema 2, which runtimes before the correction refuse rather than
     # decode without it; an uncorrected one stays schema 1
     assert d["schema_version"] == 2 and json.loads(meta.to_json())["schema_version"] == 1
+    from runtime.metadata import MetadataError
+
+    rolled = replace(meta, camera_roll=(-30.0, 30.0))  # the camera rolls the model was trained on
+    assert json.loads(rolled.to_json())["schema_version"] == 5 and "camera_roll" not in json.loads(meta.to_json())
+    assert ModelMetadata.from_json(rolled.to_json()) == rolled
+    for bad in ([-200, 30], [30, -30], "all", [1]):
+        with pytest.raises(MetadataError, match="incomplete or malformed"):
+            ModelMetadata.from_json(json.dumps({**json.loads(rolled.to_json()), "camera_roll": bad}))
     assert ModelMetadata.from_json(meta_c.to_json()).objects == corrected
     assert meta.to_json() == replace(meta, objects=tuple(meta.objects)).to_json()
 

@@ -10,7 +10,15 @@ from runtime.postprocess import Detection, decode_outputs
 from runtime.preprocess import crop
 from runtime.session import PoseSession
 from runtime.sources import Frame
-from runtime.test_time_crops import PATTERNS, check_count, combine_poses, crop_angles, shifted_squares, unturn
+from runtime.test_time_crops import (
+    PATTERNS,
+    check_count,
+    check_turns,
+    combine_poses,
+    crop_angles,
+    shifted_squares,
+    unturn,
+)
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -191,7 +199,7 @@ def test_the_pipeline_feeds_five_crops_per_box_and_returns_one_pose_each(model_f
 
 
 def test_the_pipeline_feeds_four_turned_crops_per_box(model_factory, helpers):
-    meta = helpers.make_metadata(obj_ids=(1, 2))
+    meta = helpers.make_metadata(obj_ids=(1, 2), camera_roll=(-180.0, 180.0))
     table = np.array([np.concatenate([helpers.rotation(0.1, 0.2, 0.3).reshape(9), np.zeros(3)])] * 2)
     session = PoseSession(model_factory(table, meta, kind="probe"))
     image = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
@@ -208,6 +216,21 @@ def test_the_pipeline_feeds_four_turned_crops_per_box(model_factory, helpers):
     for k, a in enumerate(crop_angles(4)):  # the nominal square turned, not shifted
         want = pipe.preprocessor.normalize(crop(image, square, 32, a)[None])[0]
         np.testing.assert_allclose(batch[k], want, atol=1e-6)
+
+
+def test_turned_crops_are_refused_for_models_not_trained_on_every_roll(model_factory, helpers):
+    """A model trained on upright views (LM-O's: rolls of +-30 deg) or one that does not say
+    gets a one-line refusal naming the fix, not poses from views it never saw (the LM-O model:
+    48.8 -> 14.2% on validation with turned crops); shifted crops stay open to every model."""
+    table = np.array([np.concatenate([np.eye(3).reshape(9), [0.0, 0.0, 1.0]])])
+    for roll, seen in [(None, "does not record the camera rolls"), ((-30.0, 30.0), "rolls of -30 .. 30 deg only")]:
+        session = PoseSession(model_factory(table, helpers.make_metadata(camera_roll=roll)))
+        with pytest.raises(PoselectrError, match=seen) as e:
+            PosePipeline(session, test_time_crops=4)
+        assert "\n" not in str(e.value) and "--test-time-crops 5" in str(e.value)
+        assert PosePipeline(session, test_time_crops=5).test_time_crops == 5
+    assert check_turns(4, (-180.0, 180.0)) == 4 and check_turns(4, (-179.5, 180.0)) == 4
+    assert check_turns(1, None) == 1
 
 
 def test_whole_frame_crops_of_several_detections_are_each_detections_five(model_factory, helpers):
