@@ -97,3 +97,7 @@ $P parity --checkpoint poselectr/assets/edge.pt --onnx poselectr/assets/edge.onn
 # the int8 drift of the averaged poses, 1.05 mm)
 $P eval --checkpoint poselectr/assets/edge.pt --data data/synth --split test --test-time-crops 5 \
   --out runs/edge9/eval_tta
+# and from four crops per box, the box turned by 0/90/180/270 deg (`--test-time-crops 4`,
+# docs/RESULTS.md, "Turned test-time crops": 74.7% on the test split)
+$P eval --checkpoint poselectr/assets/edge.pt --data data/synth --split test --test-time-crops 4 \
+  --out runs/edge9/eval_turns
