@@ -10,13 +10,13 @@ from pathlib import Path
 
 def metadata_from_checkpoint(cfg, ckpt: dict):
     """The runtime metadata for a checkpoint, as `poselectr export` writes it."""
-    from poselectr.checkpoint import model_metadata
+    from poselectr.checkpoint import camera_roll_of, model_metadata
     from poselectr.evaluate import objects_from_checkpoint
     from runtime.errors import PoselectrError
 
     if not ckpt.get("objects"):
         raise PoselectrError("the checkpoint lists no objects; it cannot be exported for the runtime")
-    return model_metadata(cfg, objects_from_checkpoint(ckpt))
+    return model_metadata(cfg, objects_from_checkpoint(ckpt), camera_roll=camera_roll_of(ckpt))
 
 
 def random_crops(meta, n: int, seed: int = 0):

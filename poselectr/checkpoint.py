@@ -79,7 +79,7 @@ def model_from_checkpoint(path: str | Path, expect_preset: str | None = None):
     return model.eval(), cfg, ckpt
 
 
-def camera_roll_of(ckpt: dict) -> tuple[float, float] | None:
+def camera_roll_of(ckpt: dict, name: str = "checkpoint") -> tuple[float, float] | None:
     """The (lo, hi) camera roll [deg] of the views a checkpoint was trained on (recorded by
     `poselectr train` from its data's `synth_info.json`), or None when it does not say."""
     from runtime.metadata import camera_roll_range
@@ -90,7 +90,7 @@ def camera_roll_of(ckpt: dict) -> tuple[float, float] | None:
     try:
         return camera_roll_range(value)
     except (TypeError, ValueError) as e:
-        raise PoselectrError(f"checkpoint camera_roll is malformed ({e}); retrain or drop the key") from None
+        raise PoselectrError(f"{name}: its camera_roll is malformed ({e}); retrain it or drop the key") from None
 
 
 def model_metadata(cfg: Config, objects, calibration_hash: str = "",

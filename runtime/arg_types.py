@@ -21,9 +21,10 @@ def add_test_time_crops(parser: argparse.ArgumentParser) -> None:
     """`--test-time-crops N` for the commands that decode poses (run, demo, eval, parity)."""
     parser.add_argument("--test-time-crops", type=int, choices=TEST_TIME_CROPS, default=1, metavar="N",
                         help="crops per box whose poses are averaged: 1 (default); 4, the box turned by "
-                             "0/90/180/270 deg (the better); 5, the box and 4 shifts along its diagonals. "
-                             "They pay with boxes from a detector or a boxes file, little with the tracker's own "
-                             "boxes; N x the inference (docs/RESULTS.md)")
+                             "0/90/180/270 deg (the better, with boxes from outside and tracked alike; only "
+                             "for models trained on every camera roll, such as the shipped edge model); 5, "
+                             "the box and 4 shifts along its diagonals (little gain on tracked boxes). "
+                             "N x the crops (docs/RESULTS.md)")
 
 
 def _integer(text: str) -> int:

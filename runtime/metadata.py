@@ -7,7 +7,8 @@ off-axis depth correction, the fitted box refinement, the paint check's points a
 config and the calibration set's hash. One JSON document under the key ``poselectr``.
 
 Model I/O, fixed since schema version 1 (version 2 adds the objects' depth corrections, version 3
-their box refinements, version 4 their paint checks):
+their box refinements, version 4 their paint checks, version 5 the camera rolls of the training
+views):
     inputs  ``image``     (B, 3, S, S) float32, normalized as `mean`/`std` say, colour `colour`
             ``obj_index`` (B,) int64, index into `objects` (not the BOP object id)
             ``crop_geometry`` (B, 3) float32, only where `crop_geometry` is true: each crop's
@@ -32,7 +33,8 @@ METADATA_KEY = "poselectr"
 # so older runtimes read them; a runtime from before version 2 refuses a corrected file ("upgrade
 # the runtime") instead of silently decoding it without its correction.
 # Version 3 adds `ObjectInfo.box_fit`, written only by files that carry one, for the same reason;
-# version 4 `ObjectInfo.paint` and `spins` (`runtime.paint_check`).
+# version 4 `ObjectInfo.paint` and `spins` (`runtime.paint_check`); version 5
+# `ModelMetadata.camera_roll` (`runtime.test_time_crops.check_turns`).
 SCHEMA_VERSION = 5
 READABLE_VERSIONS = (1, 2, 3, 4, 5)
 INPUT_IMAGE = "image"

@@ -114,7 +114,8 @@ class PosePipeline:
         undistort: bool = True,
         test_time_crops: int = 1,
     ) -> None:
-        self.test_time_crops = check_turns(test_time_crops, session.metadata.camera_roll)
+        self.test_time_crops = check_turns(test_time_crops, session.metadata.camera_roll,
+                                           str(getattr(session, "path", "the model")))
         self.session = session
         self.metadata = session.metadata
         self.intrinsics = intrinsics

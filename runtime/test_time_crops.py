@@ -7,10 +7,11 @@ crops: +2.6 points of ADD(-S) 0.1d on the validation gate crops, +2.4 on the tes
 docs/RESULTS.md). Crops turned by right angles about their centre show the network the object
 as a camera rolled about the crop's ray would see it: views as far apart as the network's
 rotation errors allow, each pose turned back (`unturn`) before the mean; no pixel is
-interpolated twice or cut off by the turn, and they gain more than the shifts. The box
-refinement is what turns the averaged, better rotation into a better depth, so boxes the
-tracker made (which it does not refine by) gain little. It costs one inference per crop, so it
-is an option (`--test-time-crops N`), not the default.
+interpolated twice or cut off by the turn, and they gain more than the shifts, on tracked boxes
+too; they are only for models trained on every camera roll (`check_turns`). The shifts pay
+through the box refinement, which turns the averaged rotation into a better depth, so boxes the
+tracker made (which it does not refine by) gain little from them. It costs one inference per
+crop, so it is an option (`--test-time-crops N`), not the default.
 
 The crops of detection b are rows b * N .. b * N + N - 1 of a batch, the nominal crop first,
 so the decoders can take the nominal crop's square and image for what follows the average (the
@@ -55,7 +56,8 @@ def check_turns(n: int, camera_roll: tuple[float, float] | None, model: str = "t
     by the checkpoint and the exported file); a one-line `PoselectrError` otherwise.
 
     A model trained on upright views (LM-O's: the camera rolled +-30 deg) has never seen an
-    object upside down: turned crops took the LM-O model from 48.8 to 14.2% on validation.
+    object upside down: on validation the LM-O model read 48.8% with five shifted crops and
+    14.2% with the four turned ones.
     """
     n = check_count(n)
     turns = np.abs(crop_angles(n))

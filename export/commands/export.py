@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     objects = objects_from_checkpoint(ckpt)
     if args.models is not None:
         objects = with_outlines(objects, args.models)
-    meta = model_metadata(cfg, objects, camera_roll=camera_roll_of(ckpt))
+    meta = model_metadata(cfg, objects, camera_roll=camera_roll_of(ckpt, str(args.checkpoint)))
     calib = (calibration_arrays(args.calib, meta, args.calib_split, args.calib_samples)
              if args.calib is not None else None)
     if args.int8 and meta.crop_geometry and calib[3] is None:

@@ -66,7 +66,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
 
     torch.set_num_threads(threads or os.cpu_count() or 1)  # 0: one per core, as ONNX Runtime
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
-    check_turns(test_time_crops, camera_roll_of(ckpt), str(checkpoint))
+    check_turns(test_time_crops, camera_roll_of(ckpt, str(checkpoint)), str(checkpoint))
     objects = objects_from_checkpoint(ckpt)
     backends = {"pytorch": torch_predictor(model)}
     tag = "" if backend == "onnxruntime" else f"{backend}_"

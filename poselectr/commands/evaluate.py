@@ -45,7 +45,7 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
     from runtime.test_time_crops import check_turns
 
     model, cfg, ckpt = model_from_checkpoint(checkpoint)
-    check_turns(test_time_crops, camera_roll_of(ckpt), str(checkpoint))
+    check_turns(test_time_crops, camera_roll_of(ckpt, str(checkpoint)), str(checkpoint))
     objects = objects_from_checkpoint(ckpt)
     m = cfg.model
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,

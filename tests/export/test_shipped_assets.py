@@ -27,6 +27,10 @@ def test_a_shipped_int8_file_carries_its_checkpoints_objects_and_depth_correctio
     assert [o.depth_correction for o in meta.objects] == [o.depth_correction for o in ours]
     assert ModelConfig(**meta.model_config) == ckpt["config_obj"].model
     assert meta.precision == "int8"
+    # the camera rolls it was trained on, which decide whether turned test-time crops are open to it
+    from poselectr.checkpoint import camera_roll_of
+
+    assert meta.camera_roll == camera_roll_of(ckpt) == {"edge": (-180.0, 180.0), "lmo": None}[name]
     # the outlines the tracker centres its boxes on (`run --track`), in both files since Dec 21
     assert all(len(o.outline) >= 4 for o in meta.objects), [len(o.outline) for o in meta.objects]
     if name == "lmo":  # BOP's LM-O ids, with the real dataset's symmetries; corrected since Dec 21
