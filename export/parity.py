@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from poselectr.evaluate import PoseRecord, Predictor, predict, score
+from poselectr.evaluate import PoseRecord, Predictor, predict, score, with_progress
 from runtime import metrics
 
 
@@ -84,7 +84,8 @@ def flips(reference: dict, other: dict, objects, k: float = 0.1) -> dict:
 
 
 def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, objects,
-               points: dict[int, np.ndarray], gates: Gates, rotation: str = "egocentric") -> dict:
+               points: dict[int, np.ndarray], gates: Gates, rotation: str = "egocentric",
+               progress_total: int = 0) -> dict:
     """Run every backend on the same crops; the first backend is the reference (PyTorch).
 
     Args:
@@ -92,9 +93,12 @@ def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, obj
         batches_fn: () -> iterable of dataset batches (called once per backend).
         translation: the model's translation mode; rotation: its rotation mode.
         objects: the model's objects; points: obj_id -> (m, 3) model points [m].
+        progress_total: the crops `batches_fn` yields, for a progress bar per backend on stderr
+            (0: none).
     """
     names = list(backends)
-    records = {n: predict(backends[n], batches_fn(), translation, rotation, objects) for n in names}
+    records = {n: predict(backends[n], with_progress(batches_fn(), progress_total, f"parity {n}")
+                          if progress_total else batches_fn(), translation, rotation, objects) for n in names}
     summaries = {n: score(records[n], objects, points) for n in names}
     ref = names[0]
     report: dict = {"reference": ref, "backends": {}, "gates": {}, "passed": True}

@@ -75,19 +75,21 @@ class EvaluationSet:
         """Batches of numpy arrays over the crops, in order (the first `limit` when given)."""
         return iterate(self.dataset, batch_size, limit)
 
-    def predict(self, predictor: Predictor, batch_size: int = 64) -> list[PoseRecord]:
-        """Decoded poses of `predictor` on every crop."""
-        return predict(predictor, self.batches(batch_size), self.translation, self.rotation,
-                       self.objects)
+    def predict(self, predictor: Predictor, batch_size: int = 64, progress: str = "") -> list[PoseRecord]:
+        """Decoded poses of `predictor` on every crop; `progress`: the label of a progress bar
+        on stderr (none when empty)."""
+        batches = self.batches(batch_size)
+        return predict(predictor, with_progress(batches, len(self), progress) if progress else batches,
+                       self.translation, self.rotation, self.objects)
 
     def score(self, records: list[PoseRecord], k: float = 0.1) -> dict:
         """`score` of decoded poses against this split (see there for the summary's keys)."""
         return score(records, list(self.objects), self.points, k, self.misses)
 
     def evaluate(self, predictor: Predictor, batch_size: int = 64,
-                 k: float = 0.1) -> tuple[dict, list[PoseRecord]]:
-        """(summary, records) of one model on this split."""
-        records = self.predict(predictor, batch_size)
+                 k: float = 0.1, progress: str = "") -> tuple[dict, list[PoseRecord]]:
+        """(summary, records) of one model on this split (`progress`: see `predict`)."""
+        records = self.predict(predictor, batch_size, progress)
         return self.score(records, k), records
 
 
@@ -166,6 +168,21 @@ def batch_crop_geometry(batch: dict):
     import torch
 
     return torch.from_numpy(crop_geometry(_np(batch["K"]), _np(batch["box"])))
+
+
+def with_progress(batches: Iterable[dict], total: int, label: str) -> Iterator[dict]:
+    """`batches` unchanged, counted in crops (`len(obj_id)`) on a progress bar on stderr:
+    scoring a split with test-time crops takes minutes per backend. Without tqdm (it comes
+    with the train extra), no bar."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        yield from batches
+        return
+    with tqdm(total=total, unit="crop", desc=label, dynamic_ncols=True, mininterval=2.0) as bar:
+        for b in batches:
+            yield b
+            bar.update(len(b["obj_id"]))
 
 
 def iterate(dataset, batch_size: int = 64, limit: int = 0) -> Iterator[dict]:

@@ -27,8 +27,8 @@ from runtime.errors import PoselectrError
 from runtime.geometry import project_to_so3, rotation_about_ray
 
 # (x, y shift of the square's centre [fraction of its side], turn of its content [deg]) of
-# each crop, the nominal crop first; patterns fixed before they were scored
-# (benchmarks/test_time_crops.py, docs/RESULTS.md)
+# each crop, the nominal crop first; patterns fixed before they were scored (the shifts by
+# benchmarks/test_time_crops.py, the turns by benchmarks/turned_crops.py; docs/RESULTS.md)
 _SHIFTS = ((0.06, 0.06, 0.0), (-0.06, -0.06, 0.0), (0.06, -0.06, 0.0), (-0.06, 0.06, 0.0))
 _TURNS = ((0.0, 0.0, 90.0), (0.0, 0.0, 180.0), (0.0, 0.0, -90.0))
 NOMINAL = (0.0, 0.0, 0.0)

@@ -92,7 +92,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
                            targets=targets, detections=detections, test_time_crops=test_time_crops)
     report = run_parity(backends, lambda: crops.batches(batch_size), m.translation, list(objects),
-                        crops.points, gates, m.rotation)
+                        crops.points, gates, m.rotation, progress_total=len(crops))
     report["test_time_crops"] = test_time_crops
     return report
 

@@ -51,7 +51,7 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
     crops = evaluation_set(data, split, objects, m.input_size, m.translation, m.rotation, limit=limit,
                            targets=targets, detections=detections, exclude_selection=exclude_selection,
                            test_time_crops=test_time_crops)
-    summary, records = crops.evaluate(torch_predictor(model), batch_size, k)
+    summary, records = crops.evaluate(torch_predictor(model), batch_size, k, progress="eval")
     return summary, records, objects, f"{cfg.preset}/{cfg.variant}" + _crops_label(test_time_crops)
 
 
@@ -70,7 +70,7 @@ def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
                            limit=limit, targets=targets, detections=detections,
                            exclude_selection=exclude_selection, test_time_crops=test_time_crops)
-    summary, records = crops.evaluate(sess.infer, batch_size, k)
+    summary, records = crops.evaluate(sess.infer, batch_size, k, progress="eval")
     return summary, records, meta.objects, f"{Path(path).name} ({backend})" + _crops_label(test_time_crops)
 
 

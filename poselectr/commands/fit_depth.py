@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     crops = evaluation_set(args.data, args.split, raw, m.input_size, m.translation, m.rotation,
                            limit=args.limit, targets=args.targets, detections=args.detections)
     print(f"{args.checkpoint}: poses of {len(crops)} crops of {args.data}/{args.split} ...", flush=True)
-    records = crops.predict(torch_predictor(model), args.batch_size)
+    records = crops.predict(torch_predictor(model), args.batch_size, progress="fit-depth")
     kw = dict(max_abs_log_error=args.max_log_error, min_crops=args.min_crops)
     fitted = depth_fit.fit_objects(records, raw, **kw)
     before = crops.score(records)

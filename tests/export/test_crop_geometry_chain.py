@@ -39,6 +39,9 @@ def test_export_eval_and_parity_of_a_crop_geometry_model(geometry_checkpoint, sm
                  "--max-drift-mm", "0.01", "--out", str(tmp_path / "parity")]) in (0, 1)
     report = json.loads((tmp_path / "parity.json").read_text())
     assert report["backends"]["onnx_fp32"]["drift"]["all"]["add_mm_mean"] < 0.01
+    err, n = capsys.readouterr().err, report["n"]  # one progress bar per backend, in crops
+    for name in report["backends"]:
+        assert f"parity {name}: 100%" in err and f"{n}/{n}" in err, name
 
 
 def test_a_calibration_set_folder_cannot_calibrate_a_crop_geometry_model(geometry_checkpoint, tmp_path, capsys):

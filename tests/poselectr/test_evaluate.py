@@ -89,7 +89,10 @@ def test_train_eval_ablate_cli(small_bop, tmp_path, capsys):
                  "--out", str(ev / "tta"), "--test-time-crops", "5", "--batch-size", "3"]) == 0
     tta = json.loads((ev / "tta" / "eval.json").read_text())
     assert tta["test_time_crops"] == 5 and tta["mean"]["n"] == summary["mean"]["n"]
-    assert "5 test-time crops" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "5 test-time crops" in cap.out
+    n = tta["mean"]["n"]  # minutes per split with test-time crops: a progress bar, counted in crops
+    assert "eval: 100%" in cap.err and f"{n}/{n}" in cap.err
     # turned crops: the checkpoint says it was trained on every roll (small_bop's uniform views);
     # one that does not say is refused before anything is scored
     from poselectr.checkpoint import load_checkpoint, save_checkpoint
