@@ -286,6 +286,21 @@ def test_int8_peak_follows_the_widest_int8_instruction(flags, macs_per_cycle):
     assert peak["gops"] == pytest.approx(2 * macs_per_cycle * 2 * 2.0)
 
 
+def test_int8_peak_is_never_below_the_measured_rate():
+    """A CPU that runs VNNI faster than the ISA table assumes (AMD Zen 5: 193 MACs/cycle/core
+    measured) would otherwise report fractions of a 'peak' it exceeds."""
+    from bench.machine import int8_peaks
+
+    machine = {"cpu": {"flags": ["avx2", "avx512f", "avx512bw", "avx512_vnni"]}}
+    probe = {"compiled": {"instruction": "vpdpbusd zmm", "by_copies": {"2": {
+        "clock_ghz": 3.0, "vnni_gmacs_total": 1200.0, "vnni_macs_per_cycle_per_core": 200.0}}}}
+    peaks = int8_peaks(machine, probe, cores=2)
+    assert peaks["vnni"]["gmacs"] == 1200.0 and peaks["vnni"]["macs_per_cycle_per_core"] == pytest.approx(200.0)
+    assert "measured" in peaks["vnni"]["source"]
+    probe["compiled"]["by_copies"]["2"]["vnni_gmacs_total"] = 500.0  # under the table's 768: the table's
+    assert int8_peaks(machine, probe, cores=2)["vnni"]["gmacs"] == pytest.approx(128 * 2 * 3.0)
+
+
 def test_bench_runs_a_crop_geometry_model_on_every_backend(tmp_path):
     """A model that reads the crop geometry is timed, calibrated and run end to end with it
     (its third input fed on every backend; the pipeline's from the box)."""
