@@ -200,19 +200,24 @@ class Bench:
         return rows
 
     def end_to_end(self, files: dict[str, Path], backends: list[str]) -> list[dict]:
-        """The runtime pipeline frame to pose on ONNX Runtime, and on OpenVINO int8 (tracked,
-        undistorting) when that backend is measured too (`poselectr run --backend openvino`)."""
+        """The runtime pipeline frame to pose on ONNX Runtime, and on OpenVINO int8 and bf16
+        (tracked, undistorting) when those backends are measured too (`poselectr run --backend
+        openvino [--precision bf16]`)."""
         a = self.args
-        plan = [("ort", p, t, True, False) for p in ("int8", "fp32") for t in a.threads]
-        plan.append(("ort", "int8", max(a.threads), False, False))
-        plan.append(("ort", "int8", max(a.threads), True, True))  # tracking on, as `poselectr run` runs live
+        # (runtime, file, threads, undistort, tracked, float precision)
+        plan = [("ort", p, t, True, False, "fp32") for p in ("int8", "fp32") for t in a.threads]
+        plan.append(("ort", "int8", max(a.threads), False, False, "fp32"))
+        plan.append(("ort", "int8", max(a.threads), True, True, "fp32"))  # tracking on, as `poselectr run` runs live
         if "openvino-int8" in backends:
-            plan.append(("openvino", "int8", max(a.threads), True, True))
-        workers = [Worker(f"e2e-{r}-{p}-t{t}-{'undistort' if u else 'rectified'}{'-tracked' if k else ''}",
+            plan.append(("openvino", "int8", max(a.threads), True, True, "fp32"))
+        if "openvino-bf16" in backends:
+            plan.append(("openvino", "fp32", max(a.threads), True, True, "bf16"))
+        workers = [Worker(f"e2e-{r}-{p if q == 'fp32' else q}-t{t}-{'undistort' if u else 'rectified'}"
+                          f"{'-tracked' if k else ''}",
                           {"setup": "pipeline", "path": str(files[p]), "threads": t, "undistort": u,
-                           "track": k, "backend": f"{r}-{p}",
+                           "track": k, "backend": f"{r}-{p if q == 'fp32' else q}", "precision": q,
                            "runtime": "openvino" if r == "openvino" else "onnxruntime"}, self.logs)
-                   for r, p, t, u, k in plan]
+                   for r, p, t, u, k, q in plan]
         rows = []
         for w in self._run(workers, a.e2e_frames, warmup=max(a.warmup, 10)):
             lat = latency_stats(w.rounds)

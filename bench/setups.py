@@ -144,7 +144,8 @@ def _setup_pipeline(spec: dict):
     from runtime.tracking import PoseTracker
 
     info = {"rss_after_import_mb": _status_mb("VmRSS")}
-    sess = open_session(spec["path"], spec.get("runtime", "onnxruntime"), threads=spec["threads"])
+    sess = open_session(spec["path"], spec.get("runtime", "onnxruntime"), threads=spec["threads"],
+                        precision=spec.get("precision", "fp32"))
     info["session"] = type(sess).__name__
     W, H = 640, 480
     K = np.array([[600.0, 0, W / 2], [0, 600.0, H / 2], [0, 0, 1]])

@@ -17,6 +17,19 @@ TRACK_SIZES = ("depth", "pose")
 TEST_TIME_CROPS = (1, 4, 5)
 
 
+# `runtime.openvino_session.OpenVinoSession`'s float precisions, the first the default
+PRECISIONS = ("fp32", "bf16")
+
+
+def add_precision(parser: argparse.ArgumentParser) -> None:
+    """`--precision` for the commands that take `--backend`."""
+    parser.add_argument("--precision", choices=PRECISIONS, default=PRECISIONS[0],
+                        help="what OpenVINO runs the file's float operations in: fp32 (default, the parity "
+                             "reference) or bf16 (--backend openvino on CPUs with AVX512_BF16 or AMX: the "
+                             "fp32 edge file 0.64x OpenVINO int8's time at the same accuracy, with more "
+                             "drift than int8; docs/BENCHMARKS.md)")
+
+
 def add_test_time_crops(parser: argparse.ArgumentParser) -> None:
     """`--test-time-crops N` for the commands that decode poses (run, demo, eval, parity)."""
     parser.add_argument("--test-time-crops", type=int, choices=TEST_TIME_CROPS, default=1, metavar="N",

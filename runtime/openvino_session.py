@@ -4,7 +4,9 @@ It reads the .onnx file the ONNX Runtime session reads, with the same metadata c
 exposes ONNX metadata_props as the model's rt_info "framework" entries) and the same input checks
 and batching (`PoseSession.infer`). Settings: one stream, latency hint, `threads` threads, and
 inference precision fp32: on CPUs with AMX or AVX512_BF16 OpenVINO would otherwise run the float
-parts of a model in bf16, which moves poses by millimetres.
+parts of a model in bf16, which moves poses by millimetres; `precision="bf16"` asks for exactly
+that, on CPUs that have it (`--precision bf16`: the edge fp32 file 0.64x OpenVINO int8's time on
+the Dec 25 host at the same accuracy, with more drift; docs/BENCHMARKS.md).
 
 A model exported with a dynamic batch axis is compiled once per batch size it is run at, with that
 size fixed (up to `STATIC_BATCHES` sizes, then one dynamic compile for the rest): OpenVINO's CPU
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.arg_types import PRECISIONS
 from runtime.errors import first_line
 from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE
 from runtime.model_file import parse_metadata
@@ -31,10 +34,11 @@ STATIC_BATCHES = 4
 class OpenVinoSession(PoseSession):
     """An exported PoseLecTr model compiled by OpenVINO for the CPU (see module doc).
 
-    Attributes: as `PoseSession`; `providers` is ["openvino:CPU"].
+    Attributes: as `PoseSession`; `providers` is ["openvino:CPU"] (["openvino:CPU:bf16"] with
+    `precision` "bf16": the float operations in bf16); `precision`: "fp32" or "bf16".
     """
 
-    def __init__(self, path: str | os.PathLike, *, threads: int = 2) -> None:
+    def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> None:
         try:
             import openvino as ov
         except ImportError as e:
@@ -44,7 +48,13 @@ class OpenVinoSession(PoseSession):
             raise ModelLoadError(f"threads must be a whole number >= 0 (0: automatic), got {threads!r}")
         if not self.path.is_file() or self.path.stat().st_size == 0:
             raise ModelLoadError(f"model file {self.path} does not exist or is empty")
+        if precision not in PRECISIONS:
+            raise ModelLoadError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         core = ov.Core()
+        if precision == "bf16" and "BF16" not in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+            # OpenVINO would quietly run fp32: a user timing bf16 would be timing something else
+            raise ModelLoadError("--precision bf16 needs a CPU with bf16 arithmetic (AVX512_BF16 or AMX), "
+                                 "and OpenVINO finds none on this one; use --precision fp32")
         try:
             model = core.read_model(str(self.path))
         except Exception as e:  # OpenVINO raises RuntimeError subclasses with long C++ traces
@@ -66,13 +76,14 @@ class OpenVinoSession(PoseSession):
         self._core = core
         self._model = model
         self._config = {"INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-                        "INFERENCE_PRECISION_HINT": "f32"}
+                        "INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32"}
+        self.precision = precision
         # batch size (None: the graph's own shapes) -> (infer request, pose output port)
         self._requests: dict[int | None, tuple] = {}
         # compiled now, so that a graph OpenVINO cannot compile fails here and the first frame of a
         # live loop (batch 1) does not pay for it
         self._request_for(None if self.batch_size is not None else 1)
-        self.providers = ["openvino:CPU"]
+        self.providers = ["openvino:CPU" + (":bf16" if precision == "bf16" else "")]
 
     def _request_for(self, batch: int | None) -> tuple:
         """The infer request of a compile with batch `batch` fixed (None: the file's shapes)."""

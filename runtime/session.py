@@ -306,21 +306,26 @@ BACKENDS = ("onnxruntime", "openvino")
 
 
 def open_session(path: str | os.PathLike, backend: str = "onnxruntime", *, threads: int = 2,
-                 **options) -> PoseSession:
+                 precision: str = "fp32", **options) -> PoseSession:
     """A session on `backend` for an exported model; both read the same file and metadata.
 
     Args:
         path: the exported .onnx file.
         backend: "onnxruntime" (the base install) or "openvino" (`pip install openvino`).
         threads: intra-op threads.
+        precision: what the float operations run in: "fp32", or "bf16" (openvino only, on CPUs
+            with AVX512_BF16 or AMX).
         options: backend options (onnxruntime: providers, optimization, spinning).
     """
     if backend == "onnxruntime":
+        if precision != "fp32":
+            raise ModelLoadError(f"--precision {precision} is OpenVINO's (--backend openvino); ONNX Runtime's "
+                                 "CPU provider runs the file's float operations in fp32")
         return PoseSession(path, threads=threads, **options)
     if backend == "openvino":
         if options:
             raise ModelLoadError(f"options {sorted(options)} are onnxruntime's; the openvino backend takes threads")
         from runtime.openvino_session import OpenVinoSession
 
-        return OpenVinoSession(path, threads=threads)
+        return OpenVinoSession(path, threads=threads, precision=precision)
     raise ModelLoadError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from runtime.arg_types import add_test_time_crops, non_negative_int
+from runtime.arg_types import add_precision, add_test_time_crops, non_negative_int
 
 HELP = "compare PyTorch, ONNX fp32 and int8 poses on held-out crops; non-zero exit if a gate fails"
 
@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the ONNX backends (host parity) (openvino: pip install openvino)")
+    add_precision(p)  # bf16 runs the fp32 file in bf16 too: hold it to int8's gates, not 0.01 mm
     add_test_time_crops(p)
 
 
@@ -53,7 +54,7 @@ def file_labels(paths: list[Path]) -> list[str]:
 
 def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: str, limit: int,
            gates, threads: int = 2, batch_size: int = 64, targets=None, detections=None,
-           backend: str = "onnxruntime", test_time_crops: int = 1) -> dict:
+           backend: str = "onnxruntime", test_time_crops: int = 1, precision: str = "fp32") -> dict:
     import torch
 
     from export.parity import run_parity
@@ -69,10 +70,10 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     check_turns(test_time_crops, camera_roll_of(ckpt, str(checkpoint)), str(checkpoint))
     objects = objects_from_checkpoint(ckpt)
     backends = {"pytorch": torch_predictor(model)}
-    tag = "" if backend == "onnxruntime" else f"{backend}_"
+    tag = ("" if backend == "onnxruntime" else f"{backend}_") + ("" if precision == "fp32" else f"{precision}_")
     int8_named = [(f"{tag}onnx_int8:{label}", p) for label, p in zip(file_labels(int8), int8)]
     for name, path in [(f"{tag}onnx_fp32", onnx), *int8_named]:
-        sess = open_session(path, backend, threads=threads)
+        sess = open_session(path, backend, threads=threads, precision=precision)
         if [o.obj_id for o in sess.metadata.objects] != [o.obj_id for o in objects]:
             raise PoselectrError(f"{path} was exported for other objects than {checkpoint}")
         if not same_depth_correction(sess.metadata.objects, objects):
@@ -94,6 +95,7 @@ def parity(checkpoint: Path, onnx: Path, int8: list[Path], data: Path, split: st
     report = run_parity(backends, lambda: crops.batches(batch_size), m.translation, list(objects),
                         crops.points, gates, m.rotation, progress_total=len(crops))
     report["test_time_crops"] = test_time_crops
+    report["precision"] = precision
     return report
 
 
@@ -177,6 +179,9 @@ def run(args: argparse.Namespace) -> int:
     check_output_file(args.out.with_suffix(".json"), "--out")
     check_output_file(args.out.with_suffix(".md"), "--out")
     if args.target != "host":
+        if args.precision != "fp32":
+            raise PoselectrError("--precision is for host parity on OpenVINO; an emulated target runs ONNX Runtime "
+                                 "in fp32")
         if args.test_time_crops != 1:
             raise PoselectrError("--test-time-crops is for host parity (PyTorch vs ONNX); an emulated "
                                  "target compares each file's single crops with the same file here")
@@ -194,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
         raise PoselectrError("parity needs --checkpoint and --onnx (or --target aarch64 with ONNX files only)")
     report = parity(args.checkpoint, args.onnx, args.int8, args.data, args.split, args.limit,
                     Gates(args.max_add_drop, args.max_drift_mm), args.threads, args.batch_size,
-                    args.targets, args.detections, args.backend, args.test_time_crops)
+                    args.targets, args.detections, args.backend, args.test_time_crops, args.precision)
     print(parity_markdown(report))
     save_report(report, args.out)
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.md')}")

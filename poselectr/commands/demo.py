@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from runtime.arg_types import TRACK_SIZES, add_test_time_crops
+from runtime.arg_types import TRACK_SIZES, add_precision, add_test_time_crops
 
 HELP = "run the shipped edge int8 model on a synthetic moving scene; print poses and ADD; save demo.rrd"
 
@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the .onnx files (openvino: pip install openvino)")
+    add_precision(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rrd", type=Path, default=Path("demo.rrd"), help="Rerun recording to save")
     p.add_argument("--spawn", action="store_true", help="spawn the Rerun viewer instead of saving")
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
                              f"{args.objects})")
     if args.overlay is not None:  # checked now: it is written after the whole run
         check_output_file(args.overlay, "--overlay", (".png", ".jpg", ".jpeg"))
-    session = open_session(args.model, args.backend, threads=args.threads)
+    session = open_session(args.model, args.backend, threads=args.threads, precision=args.precision)
     meta = session.metadata
     by_name = {o.name: o for o in builtin_objects()}
     known = [o for o in meta.objects if o.name in by_name][: args.objects]

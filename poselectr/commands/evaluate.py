@@ -11,7 +11,7 @@ import argparse
 import os
 from pathlib import Path
 
-from runtime.arg_types import add_test_time_crops, non_negative_int
+from runtime.arg_types import add_precision, add_test_time_crops, non_negative_int
 
 HELP = "evaluate a checkpoint or an exported ONNX model on a BOP split: ADD(-S) per object, errors, AUC"
 
@@ -34,6 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the .onnx files (openvino: pip install openvino)")
+    add_precision(p)
 
 
 def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0,
@@ -57,21 +58,23 @@ def evaluate_checkpoint(checkpoint: Path, data: Path, split: str, limit: int = 0
 
 def evaluate_onnx(path: Path, data: Path, split: str, limit: int = 0, batch_size: int = 64,
                   k: float = 0.1, targets=None, detections=None, threads: int = 2,
-                  backend: str = "onnxruntime", exclude_selection: int = 0, test_time_crops: int = 1):
+                  backend: str = "onnxruntime", exclude_selection: int = 0, test_time_crops: int = 1,
+                  precision: str = "fp32"):
     """(summary, records, objects, title) of an exported ONNX file, run by the runtime's session
-    on `backend` (onnxruntime or openvino)."""
+    on `backend` (onnxruntime or openvino), its float operations in `precision`."""
     from poselectr.evaluate import evaluation_set
     from runtime.session import open_session
     from runtime.test_time_crops import check_turns
 
-    sess = open_session(path, backend, threads=threads)
+    sess = open_session(path, backend, threads=threads, precision=precision)
     meta = sess.metadata
     check_turns(test_time_crops, meta.camera_roll, str(path))
     crops = evaluation_set(data, split, meta.objects, meta.input_size, meta.translation, meta.rotation,
                            limit=limit, targets=targets, detections=detections,
                            exclude_selection=exclude_selection, test_time_crops=test_time_crops)
     summary, records = crops.evaluate(sess.infer, batch_size, k, progress="eval")
-    return summary, records, meta.objects, f"{Path(path).name} ({backend})" + _crops_label(test_time_crops)
+    engine = backend if precision == "fp32" else f"{backend}, {precision}"
+    return summary, records, meta.objects, f"{Path(path).name} ({engine})" + _crops_label(test_time_crops)
 
 
 def _crops_label(n: int) -> str:
@@ -96,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
                   test_time_crops=args.test_time_crops)
     if args.model is not None:
         summary, records, objects, title = evaluate_onnx(args.model, args.data, args.split,
-                                                         threads=args.threads, backend=args.backend, **common)
+                                                         threads=args.threads, backend=args.backend,
+                                                         precision=args.precision, **common)
     else:
         summary, records, objects, title = evaluate_checkpoint(args.checkpoint, args.data, args.split, **common)
     summary["test_time_crops"] = args.test_time_crops  # so a multi-crop eval.json tells itself apart

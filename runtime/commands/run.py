@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from runtime.arg_types import TRACK_SIZES, add_test_time_crops, positive_seconds
+from runtime.arg_types import TRACK_SIZES, add_precision, add_test_time_crops, positive_seconds
 
 HELP = "run an exported .onnx model on a camera, video, image folder or stream"
 
@@ -63,6 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="inference threads (0: one per core)")
     parser.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                         help="inference engine for the .onnx file (openvino: pip install openvino)")
+    add_precision(parser)
     parser.add_argument(
         "--providers", default="CPUExecutionProvider",
         help="onnxruntime execution providers, comma-separated, in priority order",
@@ -186,11 +187,12 @@ def run(args: argparse.Namespace) -> int:
         session = open_session(
             args.model,
             threads=args.threads,
+            precision=args.precision,
             providers=[p.strip() for p in args.providers.split(",") if p.strip()],
             optimization=args.optimization,
         )
     else:
-        session = open_session(args.model, args.backend, threads=args.threads)
+        session = open_session(args.model, args.backend, threads=args.threads, precision=args.precision)
     session.warmup()  # so the first frame's timings measure the model, not its first run
     meta = session.metadata
     if args.track and not (args.boxes or args.box):

@@ -162,3 +162,42 @@ print(json.dumps({"codes": [o[:, 9:].tolist() for o in outs], "rot": outs[1][:, 
     np.testing.assert_allclose(r["codes"][2], r["codes"][1][:2])
     np.testing.assert_allclose(r["rot"], table[[0, 2, 1], :9])
     assert "crop_geometry(K, boxes)" in r["refused"]
+
+
+def test_bf16_runs_the_float_operations_in_bf16_or_is_refused_where_the_cpu_has_none(exported):
+    """`--precision bf16` compiles with OpenVINO's bf16 hint where the CPU computes in bf16, so
+    the poses are bf16's (close to fp32's, not equal); where it cannot, a one-line refusal
+    instead of a quiet fp32 run that a user would time as bf16. Both paths run on every host:
+    the refusal with the CPU's capabilities hidden."""
+    r = _child("""
+import openvino as ov
+from runtime.session import ModelLoadError
+has = "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+ref = open_session(fp32, "openvino", threads=1)
+images, idx = crops(data, ref)
+out = {"has": has}
+if has:
+    s = open_session(fp32, "openvino", threads=1, precision="bf16")
+    diff = np.abs(s.infer(images, idx) - ref.infer(images, idx))
+    hint = lambda sess, b: sess._requests[b][0].get_compiled_model().get_property("INFERENCE_PRECISION_HINT")
+    out.update(providers=s.providers, bf16=hint(s, 1) == ov.Type.bf16, fp32=hint(ref, 1) == ov.Type.f32,
+               max_diff=float(diff.max()), mean_diff=float(diff.mean()))
+real = ov.Core.get_property
+ov.Core.get_property = lambda self, *a: [] if a[-1] == "OPTIMIZATION_CAPABILITIES" else real(self, *a)
+try:
+    open_session(fp32, "openvino", threads=1, precision="bf16"); out["refused"] = ""
+except ModelLoadError as e:
+    out["refused"] = str(e)
+print(json.dumps(out))
+""", fp32=exported["fp32"], data=exported["data"])
+    assert "needs a CPU with bf16 arithmetic" in r["refused"] and "--precision fp32" in r["refused"]
+    if r["has"]:
+        assert r["providers"] == ["openvino:CPU:bf16"] and r["bf16"] and r["fp32"]
+        assert 1e-4 < r["max_diff"] and r["mean_diff"] < 0.05, r
+
+
+def test_bf16_is_openvinos_only():
+    with pytest.raises(PoselectrError, match="--precision bf16 is OpenVINO's"):
+        open_session(ASSETS / "edge.int8.onnx", precision="bf16")
+    with pytest.raises(PoselectrError, match="precision must be one of fp32, bf16"):
+        open_session(ASSETS / "edge.int8.onnx", "openvino", precision="fp16")
