@@ -26,7 +26,8 @@ What is reported (bench.json has every field, bench.md the tables):
   peak RSS, ADD(-S) 0.1d with `--data`, ratios vs PyTorch and vs ORT fp32;
 * end to end: the runtime pipeline on synthetic 640x480 frames with one box (undistortion,
   crop, normalization, inference, SO(3) projection and translation decoding), time per stage,
-  on ONNX Runtime, and on OpenVINO int8 (tracked) when openvino-int8 is among the backends;
+  on ONNX Runtime, and on OpenVINO int8 and bf16 (tracked) when openvino-int8 or openvino-bf16
+  is among the backends;
 * efficiency: executed int8 MACs (from ORT's optimized graph, so quantized ops that ORT left in
   float are not counted as int8) x 2 / p50 latency against the CPU's int8 peaks: VNNI and AMX
   from the CPU flags and clock, the same measured by a tiny VPDPBUSD/TDPBUSD loop when a C

@@ -171,7 +171,7 @@ def int8_peaks(machine: dict, probe: dict, cores: int) -> dict:
         if v and out["measured"]["vnni_gmacs"] > v["gmacs"]:
             # a peak below what ran is no peak: the core issues more VNNI per cycle than the ISA
             # table assumes, or clocks higher under vector load than the imul chain saw (AMD Zen 5,
-            # Dec 25: 193 MACs/cycle/core against the 128 assumed)
+            # Dec 25: 191-193 MACs/cycle/core against the 128 assumed)
             m = out["measured"]["vnni_gmacs"]
             out["vnni"] = {"macs_per_cycle_per_core": m / (cores * ghz), "gmacs": m, "gops": 2 * m,
                            "source": f"the probe's measured rate, above the {v['gops']:.0f} GOPS assumed "

@@ -116,7 +116,8 @@ def run_parity(backends: dict[str, Predictor], batches_fn, translation: str, obj
             ok = -e["accuracy_change"] <= gates.max_add_drop
             report["gates"][f"{n}: accuracy drop <= {gates.max_add_drop} pts"] = ok
             report["passed"] &= ok
-        if gates.max_drift_mm is not None and (gates.drift_int8 or "int8" not in n):
+        # the drift gate binds exact float kernels; int8 rows, and bf16 ones, only where asked
+        if gates.max_drift_mm is not None and (gates.drift_int8 or not ("int8" in n or "bf16" in n)):
             ok = e["drift"]["all"]["add_mm_mean"] <= gates.max_drift_mm
             report["gates"][f"{n}: mean ADD drift <= {gates.max_drift_mm} mm"] = ok
             report["passed"] &= ok

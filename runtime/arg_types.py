@@ -26,7 +26,7 @@ def add_precision(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", choices=PRECISIONS, default=PRECISIONS[0],
                         help="what OpenVINO runs the file's float operations in: fp32 (default, the parity "
                              "reference) or bf16 (--backend openvino on CPUs with AVX512_BF16 or AMX: the "
-                             "fp32 edge file 0.64x OpenVINO int8's time at the same accuracy, with more "
+                             "fp32 edge file 0.55-0.64x OpenVINO int8's time at the same accuracy, with more "
                              "drift than int8; docs/BENCHMARKS.md)")
 
 

@@ -5,7 +5,7 @@ exposes ONNX metadata_props as the model's rt_info "framework" entries) and the 
 and batching (`PoseSession.infer`). Settings: one stream, latency hint, `threads` threads, and
 inference precision fp32: on CPUs with AMX or AVX512_BF16 OpenVINO would otherwise run the float
 parts of a model in bf16, which moves poses by millimetres; `precision="bf16"` asks for exactly
-that, on CPUs that have it (`--precision bf16`: the edge fp32 file 0.64x OpenVINO int8's time on
+that, on CPUs that have it (`--precision bf16`: the edge fp32 file 0.55-0.64x OpenVINO int8's time on
 the Dec 25 host at the same accuracy, with more drift; docs/BENCHMARKS.md).
 
 A model exported with a dynamic batch axis is compiled once per batch size it is run at, with that
@@ -39,6 +39,8 @@ class OpenVinoSession(PoseSession):
     """
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> None:
+        if precision not in PRECISIONS:  # before the import: a typo should not load OpenVINO
+            raise ModelLoadError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         try:
             import openvino as ov
         except ImportError as e:
@@ -48,8 +50,6 @@ class OpenVinoSession(PoseSession):
             raise ModelLoadError(f"threads must be a whole number >= 0 (0: automatic), got {threads!r}")
         if not self.path.is_file() or self.path.stat().st_size == 0:
             raise ModelLoadError(f"model file {self.path} does not exist or is empty")
-        if precision not in PRECISIONS:
-            raise ModelLoadError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         core = ov.Core()
         if precision == "bf16" and "BF16" not in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
             # OpenVINO would quietly run fp32: a user timing bf16 would be timing something else

@@ -305,6 +305,18 @@ class PoseSession:
 BACKENDS = ("onnxruntime", "openvino")
 
 
+def check_precision(backend: str, precision: str) -> None:
+    """A one-line `ModelLoadError` unless `backend` can run float operations in `precision`
+    ("fp32" everywhere, "bf16" on openvino only); callers check before minutes of loading."""
+    from runtime.arg_types import PRECISIONS
+
+    if precision not in PRECISIONS:
+        raise ModelLoadError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision != "fp32" and backend != "openvino":
+        raise ModelLoadError(f"--precision {precision} is OpenVINO's (--backend openvino); ONNX Runtime's "
+                             "CPU provider runs the file's float operations in fp32")
+
+
 def open_session(path: str | os.PathLike, backend: str = "onnxruntime", *, threads: int = 2,
                  precision: str = "fp32", **options) -> PoseSession:
     """A session on `backend` for an exported model; both read the same file and metadata.
@@ -317,10 +329,9 @@ def open_session(path: str | os.PathLike, backend: str = "onnxruntime", *, threa
             with AVX512_BF16 or AMX).
         options: backend options (onnxruntime: providers, optimization, spinning).
     """
+    if backend in BACKENDS:  # an unknown backend is named below, whatever the precision
+        check_precision(backend, precision)
     if backend == "onnxruntime":
-        if precision != "fp32":
-            raise ModelLoadError(f"--precision {precision} is OpenVINO's (--backend openvino); ONNX Runtime's "
-                                 "CPU provider runs the file's float operations in fp32")
         return PoseSession(path, threads=threads, **options)
     if backend == "openvino":
         if options:

@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=non_negative_int, default=2, help="threads (0: one per core)")
     p.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
                    help="inference engine for the ONNX backends (host parity) (openvino: pip install openvino)")
-    add_precision(p)  # bf16 runs the fp32 file in bf16 too: hold it to int8's gates, not 0.01 mm
+    add_precision(p)  # bf16 runs the fp32 file in bf16 too: its row is gated as int8's are
     add_test_time_crops(p)
 
 
@@ -171,7 +171,10 @@ def run(args: argparse.Namespace) -> int:
     from export.parity import Gates, parity_markdown, save_report
     from runtime.errors import PoselectrError
     from runtime.output_paths import check_output_file
+    from runtime.session import check_precision
 
+    if args.target == "host":
+        check_precision(args.backend, args.precision)  # before the checkpoint and the crops load
     # the reports are written after minutes of inference (emulated aarch64: many): check now
     if not args.out.name or args.out.name in (".", "..") or args.out.is_dir():
         raise PoselectrError(f"--out {args.out} is a folder; it takes a file prefix (writes OUT.json and "

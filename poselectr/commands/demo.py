@@ -96,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
         from viz.rerun_log import RerunLogger
 
         logger = RerunLogger("spawn" if args.spawn else f"save:{args.rrd}", app_id="poselectr-demo")
-    print(f"demo: {args.model.name} ({meta.precision}, {meta.preset}/{meta.variant}), "
+    compute = getattr(session, "precision", "fp32")  # OpenVINO's --precision bf16 runs a file's floats in bf16
+    precision = meta.precision if compute == "fp32" else f"{meta.precision} file in {compute}"
+    print(f"demo: {args.model.name} ({precision}, {meta.preset}/{meta.variant}), "
           f"{len(known)} objects, {args.frames} frames, {args.threads} threads")
     errors: list[tuple[float, float]] = []  # (error [m], diameter [m])
     overlay_frames = []
@@ -141,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
                             crop=(0.0, 0.0, 0.0)) for g in frame.gt]
                 logger.log_frame(frame.index, frame.image, frame.K, [p for p in poses if p.valid],
                                  list(meta.objects), pipeline.last_timings.as_dict(),
-                                 gt_poses=gts, track=f"onnx_{meta.precision}", add_mm=add_mm)
+                                 gt_poses=gts, add_mm=add_mm,
+                                 track=f"onnx_{meta.precision}" + ("" if compute == "fp32" else f"_{compute}"))
                 if tracker is not None:
                     logger.log_tracker(frame.index, tracker.states(), list(meta.objects))
                 log_ms.append((time.perf_counter() - start) * 1000.0)

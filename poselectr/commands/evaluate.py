@@ -85,8 +85,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from poselectr.evaluate import markdown_table, plot_accuracy_curves, save_summary
+    from runtime.errors import PoselectrError
     from runtime.metrics import write_bop_csv
     from runtime.output_paths import check_output_file, check_output_folder, write_text_atomic
+    from runtime.session import check_precision
 
     # checked now: they are written after the evaluation, which may take minutes
     if args.out:
@@ -97,13 +99,18 @@ def run(args: argparse.Namespace) -> int:
     common = dict(limit=args.limit, batch_size=args.batch_size, k=args.k, targets=args.targets,
                   detections=args.detections, exclude_selection=args.exclude_selection,
                   test_time_crops=args.test_time_crops)
+    if args.model is None and args.precision != "fp32":
+        raise PoselectrError(f"--precision {args.precision} is for an exported model on OpenVINO (--model X.onnx "
+                             "--backend openvino); a checkpoint is evaluated in PyTorch fp32")
     if args.model is not None:
+        check_precision(args.backend, args.precision)  # before the crops are cut
         summary, records, objects, title = evaluate_onnx(args.model, args.data, args.split,
                                                          threads=args.threads, backend=args.backend,
                                                          precision=args.precision, **common)
     else:
         summary, records, objects, title = evaluate_checkpoint(args.checkpoint, args.data, args.split, **common)
     summary["test_time_crops"] = args.test_time_crops  # so a multi-crop eval.json tells itself apart
+    summary["precision"] = args.precision  # and a bf16 one
     table = markdown_table(summary, f"{title} on {args.data.name}/{args.split}")
     print(table)
     if summary["mean"].get("missed"):

@@ -287,7 +287,7 @@ def test_int8_peak_follows_the_widest_int8_instruction(flags, macs_per_cycle):
 
 
 def test_int8_peak_is_never_below_the_measured_rate():
-    """A CPU that runs VNNI faster than the ISA table assumes (AMD Zen 5: 193 MACs/cycle/core
+    """A CPU that runs VNNI faster than the ISA table assumes (AMD Zen 5: 191-193 MACs/cycle/core
     measured) would otherwise report fractions of a 'peak' it exceeds."""
     from bench.machine import int8_peaks
 

@@ -65,6 +65,11 @@ def test_gates_pass_a_faithful_backend_and_fail_a_drifting_one():
                         lambda: [batch], "site", OBJECTS, POINTS, Gates(max_drift_mm=0.01),
                         rotation="allocentric")
     assert not report["passed"]
+    # ... but not the fp32 file run in bf16 (`--precision bf16`): like int8, it is gated on accuracy
+    report = run_parity({"pytorch": lambda im, ix, g: exact, "openvino_bf16_onnx_fp32": lambda im, ix, g: deeper},
+                        lambda: [batch], "site", OBJECTS, POINTS, Gates(max_drift_mm=0.01),
+                        rotation="allocentric")
+    assert report["passed"] and report["gates"] == {}
 
 
 def test_flips_count_both_ways_and_bound_the_change():

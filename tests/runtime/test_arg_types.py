@@ -54,6 +54,22 @@ def test_emulated_target_parity_refuses_test_time_crops(tmp_path, capsys):
     assert "--test-time-crops is for host parity" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--model", "m.onnx", "--data", "d", "--precision", "bf16"], "--precision bf16 is OpenVINO's"),
+    (["eval", "--checkpoint", "x.pt", "--data", "d", "--backend", "openvino", "--precision", "bf16"],
+     "--precision bf16 is for an exported model on OpenVINO"),
+    (["parity", "--checkpoint", "x.pt", "--onnx", "m.onnx", "--data", "d", "--precision", "bf16"],
+     "--precision bf16 is OpenVINO's"),
+    (["parity", "--target", "aarch64", "--int8", "m.onnx", "--data", "d", "--backend", "openvino",
+      "--precision", "bf16"], "--precision is for host parity on OpenVINO"),
+])
+def test_bf16_where_it_cannot_run_is_refused_before_anything_loads(argv, message, tmp_path, capsys):
+    """None of these files exists: the refusal comes first, not a missing-file error minutes in,
+    and never a quiet fp32 run labelled bf16."""
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_a_missing_optional_dependency_names_its_extra(monkeypatch, capsys):
     monkeypatch.setitem(__import__("sys").modules, "rerun", None)  # import rerun -> ModuleNotFoundError
     assert main(["demo", "--frames", "1", "--objects", "1"]) == 2
