@@ -22,11 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.arg_types import PRECISIONS
 from runtime.errors import first_line
 from runtime.metadata import INPUT_GEOMETRY, INPUT_IMAGE, INPUT_OBJECT, METADATA_KEY, OUTPUT_POSE
 from runtime.model_file import parse_metadata
-from runtime.session import ModelLoadError, PoseSession
+from runtime.session import ModelLoadError, PoseSession, check_precision
 
 STATIC_BATCHES = 4
 
@@ -39,8 +38,7 @@ class OpenVinoSession(PoseSession):
     """
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 2, precision: str = "fp32") -> None:
-        if precision not in PRECISIONS:  # before the import: a typo should not load OpenVINO
-            raise ModelLoadError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        check_precision("openvino", precision)  # before the import: a typo should not load OpenVINO
         try:
             import openvino as ov
         except ImportError as e:
