@@ -53,6 +53,12 @@ def targets(report: dict) -> list[dict]:
         frac = eff[0]["fraction_vnni_peak"] if eff else None
         add(f"{backend} int8 ops/s / VNNI peak", frac, TARGETS["vnni_fraction"], ">=",
             frac * i8["latency_ms"]["p50"] / i8["latency_ms"]["p10"] if frac and i8 else None)
+    # the end-to-end goal is frame rate on the best backend, int8 or not: bf16 counts where it ran
+    bf16 = [e for e in report["e2e"] if e["backend"] == "openvino-bf16" and e["threads"] == threads
+            and e["undistort"] and e.get("tracked")]
+    if bf16:
+        add("end-to-end FPS (openvino-bf16, undistortion, tracking, 1 object)", bf16[0]["fps"],
+            TARGETS["e2e_fps"], ">=", 1e3 / bf16[0]["frame_ms"]["p10"])
     add("int8 file / fp32 file", report["model"]["file_ratio_int8_vs_fp32"],
         TARGETS["int8_file_ratio"], "<=")
     return out

@@ -150,6 +150,13 @@ def test_targets_count_every_int8_backend_measured():
     fps = got["end-to-end FPS (openvino-int8, undistortion, tracking, 1 object)"]
     assert fps["value"] == 450.0 and fps["met"] is (450.0 >= TARGETS["e2e_fps"])
     assert got["end-to-end FPS (ort-int8, undistortion, tracking, 1 object)"]["value"] == 300.0
+    assert not any("bf16" in name for name in got)
+    # the frame-rate goal is for the best backend, int8 or not: OpenVINO bf16's loop counts too
+    rep["e2e"].append(e2e("openvino-bf16", 520.0))
+    got = {t["target"]: t for t in targets(rep)}
+    bf16 = got["end-to-end FPS (openvino-bf16, undistortion, tracking, 1 object)"]
+    assert bf16["value"] == 520.0 and bf16["met"] is (520.0 >= TARGETS["e2e_fps"])
+    assert bf16["value_at_p10"] == pytest.approx(1e3 / (900 / 520.0))
 
 
 def test_paired_ratio_is_a_over_b_per_round():
